@@ -1,0 +1,1 @@
+"""The ``imu-panorama`` command line: one module per subcommand, each with ``add_parser``."""
