@@ -28,14 +28,14 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    """The full parser; with ``only`` just that subcommand's module is imported."""
+    """The parser; only the module of subcommand ``only`` is imported (none for ``--help``)."""
     parser = argparse.ArgumentParser(
         prog="imu-panorama",
         description="Orientation tracking from an IMU and panorama stitching.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in SUBCOMMANDS.items():
-        if only is not None and name != only:
+        if name != only:
             sub.add_parser(name, help=help_text)
             continue
         mod = importlib.import_module(f"app.cli.{module}")
