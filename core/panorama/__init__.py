@@ -1,0 +1,24 @@
+"""Panorama stitching: camera models, projections, incremental stitcher, overlap error, render.
+
+Conventions (issue 3): rotations ``R`` are body -> world ``(3, 3)``; quaternions ``(w, x, y, z)``.
+The camera looks along body +x, image right = body -y, image up = body +z. Panoramas use
+``column = W (0.5 - lon / 2pi)`` with ``lon = atan2(y, x)`` (world +x at the centre, +y left of
+centre, up at row 0). See ``docs/panorama.md``.
+"""
+
+from .camera import AngularCamera, Camera, PinholeCamera, make_camera
+from .projection import Cylindrical, Equirectangular, Projection, make_projection
+from .render import render_camera_frames, render_view
+
+__all__ = [
+    "AngularCamera",
+    "Camera",
+    "Cylindrical",
+    "Equirectangular",
+    "PinholeCamera",
+    "Projection",
+    "make_camera",
+    "make_projection",
+    "render_camera_frames",
+    "render_view",
+]

@@ -1,0 +1,182 @@
+"""Render camera frames from an equirectangular world image (the synthetic camera).
+
+The world image is the ground truth of the synthetic rig: an equirectangular RGB image in the
+projection convention of :mod:`core.panorama.projection` (column ``W (0.5 - lon/2pi)``, row
+``H (0.5 - lat/pi)``). A frame is rendered by casting the camera's body rays through the
+body -> world rotation ``R`` and sampling the world image bilinearly (wrapping in longitude and
+over the poles). :func:`render_camera_frames` adds a slowly varying per-frame exposure gain and
+pixel noise, reproducibly from a seeded generator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import cv2
+import numpy as np
+
+from core.errors import DataError
+
+from .camera import Camera, PinholeCamera
+
+_PAD = 2  # pixels of spherical wrap-around padding of the world image
+
+
+def pad_world(world_rgb: np.ndarray) -> np.ndarray:
+    """World image padded by 2 pixels with its spherical neighbours (wrap in longitude; rows
+    beyond a pole continue on the opposite meridian), ``(H+4, W+4, 3)`` uint8 contiguous."""
+    w = _check_world(world_rgb)
+    h, wd = w.shape[:2]
+    p = _PAD
+    half = wd // 2
+    top = np.roll(w[:p][::-1], half, axis=1)  # row -1-i == row i at lon + pi
+    bottom = np.roll(w[-p:][::-1], half, axis=1)
+    mid = np.concatenate([top, w, bottom], axis=0)
+    return np.ascontiguousarray(np.concatenate([mid[:, -p:], mid, mid[:, :p]], axis=1))
+
+
+def _check_world(world_rgb: np.ndarray) -> np.ndarray:
+    w = np.asarray(world_rgb)
+    if w.ndim != 3 or w.shape[2] != 3 or w.dtype != np.uint8:
+        raise DataError("world image", f"expected (H, W, 3) uint8, got {w.shape} {w.dtype}")
+    if w.shape[1] < 8 or w.shape[0] < 4:
+        raise DataError("world image", f"too small: {w.shape[1]}x{w.shape[0]}")
+    return w
+
+
+class _Renderer:
+    """Precomputed rays + padded world image; :meth:`view` renders one noise-free frame.
+
+    Longitude is taken as ``phase = atan2(-y, x)`` in ``[0, 2pi)`` (cv2.phase, fast), i.e.
+    ``column = W (0.5 + phase / 2pi) mod W``; the world image is stored with its columns
+    starting at ``floor(W/2) - pad`` so that this needs no modulo. Rows use the colatitude
+    ``atan2(rho, z)`` in ``[0, pi]``: ``row = H colat / pi``.
+    """
+
+    def __init__(self, world_rgb: np.ndarray, camera: Camera | None) -> None:
+        self.camera = camera if camera is not None else PinholeCamera()
+        padded = pad_world(world_rgb)  # columns -pad .. W+pad-1
+        self.h, self.w = padded.shape[0] - 2 * _PAD, padded.shape[1] - 2 * _PAD
+        self.start = self.w // 2 - _PAD  # first world column stored
+        cols = np.arange(self.start, self.start + self.w + 2 * _PAD) % self.w + _PAD
+        self.world = np.ascontiguousarray(padded[:, cols])
+        rays = self.camera.rays().reshape(-1, 3).T  # (3, h*w) body rays
+        self.rays = np.ascontiguousarray(rays.astype(np.float32))
+        self.flip = np.diag([1.0, -1.0, 1.0]).astype(np.float32)
+        n = self.rays.shape[1]
+        self._xyz = np.empty((3, n), dtype=np.float32)
+        self._rho = np.empty(n, dtype=np.float32)
+        self._mx = np.empty(n, dtype=np.float32)
+        self._my = np.empty(n, dtype=np.float32)
+
+    def view(self, R: np.ndarray, dst: np.ndarray | None = None) -> np.ndarray:
+        R = np.asarray(R, dtype=np.float64)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise DataError("rotation", f"expected a finite (3, 3) matrix, got {R.shape}")
+        # world rays with y negated: rows (x, -y, z), each contiguous
+        np.matmul(self.flip @ R.astype(np.float32), self.rays, out=self._xyz)
+        x, ny, z = self._xyz
+        cv2.phase(x, ny, angle=self._mx)  # atan2(-y, x) in [0, 2pi) = -lon mod 2pi
+        cv2.magnitude(x, ny, magnitude=self._rho)
+        cv2.phase(z, self._rho, angle=self._my)  # colatitude in [0, pi]
+        self._mx *= np.float32(self.w / (2 * math.pi))
+        self._mx += np.float32(self.w / 2.0 - 0.5 - self.start)
+        self._my *= np.float32(self.h / math.pi)
+        self._my += np.float32(_PAD - 0.5)
+        hw = (self.camera.height, self.camera.width)
+        return cv2.remap(self.world, self._mx.reshape(hw), self._my.reshape(hw),
+                         cv2.INTER_LINEAR, dst=dst, borderMode=cv2.BORDER_REPLICATE)
+
+
+def render_view(world_rgb: np.ndarray, R: np.ndarray, camera: Camera | None = None) -> np.ndarray:
+    """One noise-free camera frame ``(h, w, 3)`` uint8 seen with body -> world rotation ``R``.
+
+    Args:
+        world_rgb: (H, W, 3) uint8 equirectangular world image (project convention).
+        R: (3, 3) rotation body -> world at the frame.
+        camera: camera model (default :class:`PinholeCamera`, 320x240, 60x45 deg).
+    """
+    return _Renderer(world_rgb, camera).view(R)
+
+
+def exposure_gains(n: int, rng: np.random.Generator, jitter: float,
+                   correlation: float = 0.9) -> np.ndarray:
+    """(n,) per-frame exposure gains: ``exp(s_k)`` with ``s`` an AR(1) process of stationary
+    standard deviation ``jitter`` (auto-exposure drifts slowly, it does not flicker)."""
+    if n == 0:
+        return np.zeros(0)
+    e = rng.standard_normal(n) * jitter
+    s = np.empty(n)
+    s[0] = e[0]
+    k = math.sqrt(1.0 - correlation**2)
+    for i in range(1, n):
+        s[i] = correlation * s[i - 1] + k * e[i]
+    return np.exp(s)
+
+
+def render_camera_frames(
+    world_rgb: np.ndarray,
+    R: np.ndarray,
+    camera: Camera | None = None,
+    rng: np.random.Generator | int | None = None,
+    exposure_jitter: float = 0.05,
+    noise_std: float = 2.0,
+    out: np.ndarray | None = None,
+    progress: bool | Iterable = False,
+) -> np.ndarray:
+    """Render camera frames ``(K, h, w, 3)`` uint8 through the camera model.
+
+    Bilinear sampling of the world image, then per frame ``clip(g_k * frame + noise)`` with
+    ``g_k`` a slowly varying exposure gain (log-gain AR(1), std ``exposure_jitter``) and
+    Gaussian pixel noise of ``noise_std`` grey levels. Deterministic for a seeded ``rng``.
+
+    Args:
+        world_rgb: (H, W, 3) uint8 equirectangular world image.
+        R: (K, 3, 3) rotations body -> world, one per frame.
+        camera: camera model (default :class:`PinholeCamera`).
+        rng: numpy Generator or seed (None = seed 0, so results are reproducible).
+        exposure_jitter: std of the log exposure gain (0 = constant exposure).
+        noise_std: pixel noise std in grey levels (0 = none).
+        out: optional (K, h, w, 3) uint8 array to fill (may be a view of the course's
+            (h, w, 3, K) layout); frames are written one at a time.
+        progress: show a tqdm progress bar.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise DataError("rotations", f"expected (K, 3, 3), got {R.shape}")
+    gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(
+        0 if rng is None else rng)
+    rend = _Renderer(world_rgb, camera)
+    k = R.shape[0]
+    shape = (k, rend.camera.height, rend.camera.width, 3)
+    if out is None:
+        out = np.empty(shape, dtype=np.uint8)
+    elif out.shape != shape or out.dtype != np.uint8:
+        raise DataError("out", f"expected {shape} uint8, got {out.shape} {out.dtype}")
+    gains = exposure_gains(k, gen, exposure_jitter) if exposure_jitter > 0 else np.ones(k)
+    buf = np.empty(shape[1:], dtype=np.uint8)
+    fbuf = np.empty(shape[1:], dtype=np.float32)
+    size = int(np.prod(shape[1:]))
+    # Gaussian noise: a pool of 4 frames' worth, read at a random offset per frame (drawing
+    # fresh normals per frame would cost more than the rendering itself).
+    pool = (gen.standard_normal(4 * size, dtype=np.float32) * np.float32(noise_std)
+            if noise_std > 0 else None)
+    it: Iterable[int] = range(k)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="render frames", unit="frame")
+    for i in it:
+        rend.view(R[i], dst=buf)
+        if noise_std > 0 or gains[i] != 1.0:
+            np.multiply(buf, np.float32(gains[i]), out=fbuf, dtype=np.float32)
+            if pool is not None:
+                off = int(gen.integers(0, 3 * size))
+                fbuf += pool[off:off + size].reshape(shape[1:])
+            fbuf += 0.5
+            np.clip(fbuf, 0.0, 255.0, out=fbuf)
+            out[i] = fbuf.astype(np.uint8)
+        else:
+            out[i] = buf
+    return out
