@@ -1,0 +1,500 @@
+"""Second-order (Gauss-Newton) orientation smoother on the tangent space of SO(3).
+
+The smoother solves a batch least-squares problem over the whole recording, like the seed's
+PGD cost, but with a better model and a solver that converges in a handful of steps:
+
+State per sample ``t`` (``T`` samples), a block of ``n = 12`` tangent-space unknowns:
+
+* ``q_t``: orientation, unit quaternion ``(w, x, y, z)`` body -> world; perturbed on the right,
+  ``q_t <- q_t o exp([0, delta_t / 2])`` (``delta_t`` in radians, body frame).
+* ``v_t``: world-frame velocity in m/s (world z up).
+* ``bg_t``: gyroscope bias in rad/s (body frame); a slow random walk (nearly constant).
+* ``ba_t``: accelerometer bias in g (body frame); a slow random walk (nearly constant).
+
+Residuals (each whitened by its standard deviation, so the weights are *noise densities* and
+one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
+
+* motion (gyro), per step ``t -> t+1`` with ``tau_t = ts[t+1] - ts[t]``::
+
+      r_m = Log( Exp(tau_t (w_t - bg_t))^T R_t^T R_{t+1} ),     std = gyro_noise * sqrt(tau_t)
+
+  down-weighted by ``saturated_weight`` on steps where a gyro channel is clipped.
+* velocity (accelerometer; gravity information that survives linear accelerations)::
+
+      r_v = v_{t+1} - v_t - tau_t g0 (R_t (a_t - ba_t) - e3),  std = acc_noise * sqrt(tau_t)
+
+  with a Huber loss (threshold ``huber_k`` standard deviations) so tapping / vibration / shocks
+  do not pull the tilt.
+* velocity prior ``r_p = v_t`` with std ``velocity_std * sqrt(velocity_time / tau_t)``: keeps the
+  velocity bounded (the mean linear acceleration over a window is the velocity change over its
+  length, close to zero), so over long windows the world-frame mean of ``R_t a_t`` is ``e3``.
+* bias random walks ``bg_{t+1} - bg_t`` (std ``gyro_bias_walk * sqrt(tau_t)``) and
+  ``ba_{t+1} - ba_t`` (std ``acc_bias_walk * sqrt(tau_t)``); priors on ``bg_0`` / ``ba_0``.
+* gauge: the heading (rotation about world z) is unobservable without a magnetometer; a
+  prior on the yaw component of ``delta_0`` keeps the initial heading of the initialisation.
+
+Every residual links at most two neighbouring samples, so the Gauss-Newton normal equations
+are block tridiagonal: they are stored in LAPACK lower banded form (``12 T`` rows, bandwidth
+``2 n - 1 = 23``) and solved by a banded Cholesky factorisation
+(:func:`scipy.linalg.cholesky_banded` / :func:`scipy.linalg.cho_solve_banded`), O(T) time and
+memory per iteration. The constant biases are slow random walks instead of single global
+variables, which keeps the matrix banded (no arrowhead / Schur complement needed).
+
+Initialisation: plain gyro integration from ``q_0`` (the caller's, usually
+:func:`core.initial.initial_orientation`: tilt from the accelerometer over the static start),
+zero velocity and zero biases (the calibration already removed the static-start gyro mean).
+
+Units: seconds, rad/s, accelerations in g (``+1 g`` on the up axis at rest), velocities in m/s.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+
+from core import quaternion as quat
+from core.data import ImuSamples
+from core.errors import DataError, EstimationError
+
+#: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
+G0 = 9.80665
+
+#: Tangent-space unknowns per sample: orientation (3), velocity (3), gyro bias (3), acc bias (3).
+BLOCK = 12
+_TH, _V, _BG, _BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+_E3 = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SmootherParams:
+    """Noise model and solver settings of :class:`Smoother` (one default for all data sets).
+
+    The defaults were chosen once, on the shared ECE276A sets 1-6 (100 Hz) and the 11 shared
+    BROAD trials (286 Hz) together, by a coarse grid over ``acc_noise``, ``velocity_std`` and
+    ``gyro_noise`` (see ``docs/benchmarks.md``); they are never changed per set.
+
+    Attributes:
+        gyro_noise: gyroscope noise density, rad/s/sqrt(Hz) (angle random walk); also absorbs
+            gyro scale / axis errors. Default 0.003.
+        acc_noise: accelerometer noise density driving the velocity states, m/s^2/sqrt(Hz)
+            (velocity random walk); also absorbs calibration errors. Default 0.3.
+        velocity_std: prior standard deviation of the world-frame velocity, m/s. Default 0.5.
+        velocity_time: time constant of the velocity prior, s: the prior on one sample has
+            weight ``tau_t / velocity_time``, so its total strength per second is rate
+            independent. Default 1.0.
+        gyro_bias_walk: gyro bias random walk, rad/s/sqrt(s). Default 1e-4.
+        gyro_bias_std: prior std of the initial gyro bias (after calibration), rad/s.
+            Default 0.02.
+        acc_bias_walk: accelerometer bias random walk, g/sqrt(s). Default 1e-5.
+        acc_bias_std: prior std of the accelerometer bias, g (about 1 ADC count of the course
+            rig is 0.011 g). Default 0.01. Set ``estimate_acc_bias=False`` to drop it.
+        estimate_acc_bias: estimate the accelerometer bias states (else fixed at 0).
+            Default True.
+        huber_k: Huber threshold of the velocity residual, in standard deviations. Default 3.
+        saturated_weight: factor on the motion-residual weight (information) of steps where a
+            gyro channel is saturated (the measured rate is wrong there). Default 1e-4.
+        yaw_prior_std: std of the heading gauge prior on the first sample, rad. Default 1e-3.
+        max_iterations: Gauss-Newton iterations at most. Default 12.
+        tol: stop when the relative cost decrease is below this. Default 1e-7.
+    """
+
+    gyro_noise: float = 0.003
+    acc_noise: float = 0.3
+    velocity_std: float = 0.5
+    velocity_time: float = 1.0
+    gyro_bias_walk: float = 1e-4
+    gyro_bias_std: float = 0.02
+    acc_bias_walk: float = 1e-5
+    acc_bias_std: float = 0.01
+    estimate_acc_bias: bool = True
+    huber_k: float = 3.0
+    saturated_weight: float = 1e-4
+    yaw_prior_std: float = 1e-3
+    max_iterations: int = 12
+    tol: float = 1e-7
+
+    def validate(self) -> None:
+        """Raise :class:`DataError` on a non-positive noise value or iteration count."""
+        for name in ("gyro_noise", "acc_noise", "velocity_std", "velocity_time",
+                     "gyro_bias_walk", "gyro_bias_std", "acc_bias_walk", "acc_bias_std",
+                     "huber_k", "saturated_weight", "yaw_prior_std"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0):
+                raise DataError("smoother parameters", f"{name} must be > 0, got {value}")
+        if self.max_iterations < 0:
+            raise DataError("smoother parameters", "max_iterations must be >= 0")
+
+
+@dataclass
+class SmootherState:
+    """The current estimate (all arrays have one row per IMU sample).
+
+    Attributes:
+        quat: (T, 4) unit quaternions (w, x, y, z), body -> world.
+        velocity: (T, 3) world-frame velocity, m/s.
+        gyro_bias: (T, 3) gyro bias, rad/s, body frame.
+        acc_bias: (T, 3) accelerometer bias, g, body frame.
+    """
+
+    quat: np.ndarray
+    velocity: np.ndarray
+    gyro_bias: np.ndarray
+    acc_bias: np.ndarray
+
+
+@dataclass
+class SmootherResult:
+    """Outcome of :meth:`Smoother.run`.
+
+    Attributes:
+        state: final :class:`SmootherState`.
+        cost_history: cost (0.5 * robust sum of squared whitened residuals) before each
+            iteration and after the last.
+        iterations: Gauss-Newton iterations done.
+        seconds: wall time of the iterations.
+    """
+
+    state: SmootherState
+    cost_history: list[float] = field(default_factory=list)
+    iterations: int = 0
+    seconds: float = 0.0
+
+    @property
+    def quat(self) -> np.ndarray:
+        """(T, 4) wxyz body -> world."""
+        return self.state.quat
+
+
+# ----------------------------------------------------------------------------- SO(3) helpers
+
+
+def _hat(v: np.ndarray) -> np.ndarray:
+    """Skew matrices ``[v]x`` (..., 3, 3) with ``[v]x u = v x u``."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack([
+        np.stack([z, -v[..., 2], v[..., 1]], -1),
+        np.stack([v[..., 2], z, -v[..., 0]], -1),
+        np.stack([-v[..., 1], v[..., 0], z], -1),
+    ], -2)
+
+
+def _jr(phi: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3), ``Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d)``, (..., 3, 3)."""
+    th2 = np.sum(phi * phi, -1)
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 0.5 - th2 / 24.0, (1 - np.cos(th)) / np.where(small, 1.0, th2))
+    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - np.sin(th)) / (th2 * th))
+    K = _hat(phi)
+    return np.eye(3) - a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def _jr_inv(phi: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobian of SO(3), ``Log(Exp(phi) Exp(d)) ~ phi + Jr^-1(phi) d``."""
+    th2 = np.sum(phi * phi, -1)
+    small = th2 < 1e-8
+    th = np.sqrt(np.where(small, 1.0, th2))
+    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
+                 1.0 / np.where(small, 1.0, th2)
+                 - (1 + np.cos(th)) / (2 * th * np.where(small, 1.0, np.sin(th))))
+    K = _hat(phi)
+    return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
+
+
+# ----------------------------------------------------------------------------- the problem
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """Data of one smoothing problem, precomputed once."""
+
+    tau: np.ndarray  # (T-1,) s
+    gyro: np.ndarray  # (T-1, 3) rad/s used on step t
+    acc: np.ndarray  # (T-1, 3) g used on step t
+    w_motion: np.ndarray  # (T-1,) information of the motion residual, 1/rad^2
+    w_vel: np.ndarray  # (T-1,) information of the velocity residual, (m/s)^-2
+    w_vprior: np.ndarray  # (T,) information of the velocity prior, (m/s)^-2
+    w_bg_walk: np.ndarray  # (T-1,)
+    w_ba_walk: np.ndarray  # (T-1,)
+    yaw_axis0: np.ndarray  # (3,) world z in the body frame of the initial sample
+
+
+def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _Problem:
+    ts = np.asarray(samples.ts, dtype=np.float64)
+    tau = np.diff(ts)
+    T = ts.shape[0]
+    tau_r = np.maximum(tau, 1e-6)
+    w_motion = 1.0 / (p.gyro_noise**2 * tau_r)
+    if samples.gyro_saturated is not None:
+        sat = np.asarray(samples.gyro_saturated, dtype=bool).any(axis=-1)
+        bad = sat[:-1] | sat[1:]
+        w_motion = np.where(bad, w_motion * p.saturated_weight, w_motion)
+    tau_node = np.empty(T)
+    tau_node[:-1] = tau
+    tau_node[-1] = tau[-1]
+    w_vprior = tau_node / (p.velocity_time * p.velocity_std**2)
+    return _Problem(
+        tau=tau,
+        gyro=np.asarray(samples.gyro[:-1], dtype=np.float64),
+        acc=np.asarray(samples.acc[:-1], dtype=np.float64),
+        w_motion=w_motion,
+        w_vel=1.0 / (p.acc_noise**2 * tau_r),
+        w_vprior=w_vprior,
+        w_bg_walk=1.0 / (p.gyro_bias_walk**2 * tau_r),
+        w_ba_walk=1.0 / (p.acc_bias_walk**2 * tau_r),
+        yaw_axis0=quat.rotate(quat.conjugate(q0), _E3),
+    )
+
+
+def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
+    """Unwhitened residuals of the current state."""
+    q = st.quat
+    phi = pb.tau[:, None] * (pb.gyro - st.gyro_bias[:-1])
+    rel = quat.multiply(quat.conjugate(q[:-1]), q[1:])
+    r_m = quat.to_rotvec(quat.multiply(quat.conjugate(quat.from_rotvec(phi)), rel))
+    a_world = quat.rotate(q[:-1], pb.acc - st.acc_bias[:-1])
+    r_v = st.velocity[1:] - st.velocity[:-1] - pb.tau[:, None] * G0 * (a_world - _E3)
+    return {
+        "motion": r_m,
+        "phi": phi,
+        "vel": r_v,
+        "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
+        "ba_walk": st.acc_bias[1:] - st.acc_bias[:-1],
+    }
+
+
+def _huber_weights(z2: np.ndarray, k: float) -> np.ndarray:
+    """IRLS weights of the Huber loss on squared whitened norms ``z2``."""
+    z = np.sqrt(z2)
+    return np.where(z <= k, 1.0, k / np.maximum(z, 1e-300))
+
+
+def _huber_cost(z2: np.ndarray, k: float) -> np.ndarray:
+    z = np.sqrt(z2)
+    return np.where(z <= k, 0.5 * z2, k * z - 0.5 * k * k)
+
+
+def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float:
+    r = _residuals(pb, st) if res is None else res
+    c = 0.5 * np.sum(pb.w_motion * np.sum(r["motion"] ** 2, -1))
+    c += np.sum(_huber_cost(pb.w_vel * np.sum(r["vel"] ** 2, -1), p.huber_k))
+    c += 0.5 * np.sum(pb.w_vprior * np.sum(st.velocity**2, -1))
+    c += 0.5 * np.sum(pb.w_bg_walk * np.sum(r["bg_walk"] ** 2, -1))
+    c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
+    if p.estimate_acc_bias:
+        c += 0.5 * np.sum(pb.w_ba_walk * np.sum(r["ba_walk"] ** 2, -1))
+        c += 0.5 * np.sum(st.acc_bias[0] ** 2) / p.acc_bias_std**2
+    return float(c)
+
+
+def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
+    """Block-tridiagonal Gauss-Newton system: diagonal blocks D (T, n, n), sub-diagonal blocks
+    O (T-1, n, n) (row block t+1, column block t) and gradient g (T, n)."""
+    T = st.quat.shape[0]
+    n = BLOCK
+    D = np.zeros((T, n, n))
+    O = np.zeros((T - 1, n, n))
+    g = np.zeros((T, n))
+    res = _residuals(pb, st)
+
+    def pair(A: np.ndarray, B: np.ndarray, r: np.ndarray, w: np.ndarray) -> None:
+        # residual r (T-1, m) with Jacobians A wrt block t, B wrt block t+1, information w.
+        wA = w[:, None, None] * A
+        wB = w[:, None, None] * B
+        D[:-1] += np.einsum("kmi,kmj->kij", wA, A)
+        D[1:] += np.einsum("kmi,kmj->kij", wB, B)
+        O[:] += np.einsum("kmi,kmj->kij", wB, A)
+        g[:-1] += np.einsum("kmi,km->ki", wA, r)
+        g[1:] += np.einsum("kmi,km->ki", wB, r)
+
+    # motion residual
+    r_m = res["motion"]
+    Jinv = _jr_inv(r_m)
+    Rr_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(r_m)), -1, -2)
+    E_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(res["phi"])), -1, -2)
+    A = np.zeros((T - 1, 3, n))
+    B = np.zeros((T - 1, 3, n))
+    JR = Jinv @ Rr_T
+    A[:, :, _TH] = -JR @ E_T
+    A[:, :, _BG] = JR @ _jr(res["phi"]) * pb.tau[:, None, None]
+    B[:, :, _TH] = Jinv
+    pair(A, B, r_m, pb.w_motion)
+
+    # velocity residual (Huber via IRLS)
+    r_v = res["vel"]
+    w_v = pb.w_vel * _huber_weights(pb.w_vel * np.sum(r_v**2, -1), p.huber_k)
+    R = quat.to_matrix(st.quat[:-1])
+    a_c = pb.acc - st.acc_bias[:-1]
+    A = np.zeros((T - 1, 3, n))
+    B = np.zeros((T - 1, 3, n))
+    s = (pb.tau * G0)[:, None, None]
+    A[:, :, _TH] = s * (R @ _hat(a_c))
+    A[:, :, _V] = -np.eye(3)
+    if p.estimate_acc_bias:
+        A[:, :, _BA] = s * R
+    B[:, :, _V] = np.eye(3)
+    pair(A, B, r_v, w_v)
+
+    # bias random walks
+    for sl, key, w, on in ((_BG, "bg_walk", pb.w_bg_walk, True),
+                           (_BA, "ba_walk", pb.w_ba_walk, p.estimate_acc_bias)):
+        if not on:
+            continue
+        A = np.zeros((T - 1, 3, n))
+        B = np.zeros((T - 1, 3, n))
+        A[:, :, sl] = -np.eye(3)
+        B[:, :, sl] = np.eye(3)
+        pair(A, B, res[key], w)
+
+    # unary priors: velocity, initial biases, heading gauge
+    idx = np.arange(3, 6)
+    D[:, idx, idx] += pb.w_vprior[:, None]
+    g[:, _V] += pb.w_vprior[:, None] * st.velocity
+    idx = np.arange(6, 9)
+    D[0, idx, idx] += 1.0 / p.gyro_bias_std**2
+    g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
+    idx = np.arange(9, 12)
+    if p.estimate_acc_bias:
+        D[0, idx, idx] += 1.0 / p.acc_bias_std**2
+        g[0, _BA] += st.acc_bias[0] / p.acc_bias_std**2
+    else:
+        D[:, idx, idx] += 1.0  # acc-bias unknowns unused: keep the matrix regular
+    u = pb.yaw_axis0
+    D[0, _TH, _TH] += np.outer(u, u) / p.yaw_prior_std**2
+    return D, O, g
+
+
+def to_banded(D: np.ndarray, O: np.ndarray) -> np.ndarray:
+    """LAPACK lower banded storage ``ab[d, j] = H[j + d, j]`` of the symmetric block-tridiagonal
+    matrix with diagonal blocks ``D`` (T, n, n) and sub-diagonal blocks ``O`` (T-1, n, n)
+    (``O[t]`` = rows of block t+1, columns of block t). Shape ``(2 n, T n)``."""
+    T, n, _ = D.shape
+    ab = np.zeros((2 * n, T * n))
+    view = ab.reshape(2 * n, T, n)  # view[d, t, c] = H[t n + c + d, t n + c]
+    for c in range(n):
+        for d in range(2 * n):
+            r = c + d
+            if r < n:
+                view[d, :, c] = D[:, r, c]
+            elif r < 2 * n and T > 1:
+                view[d, :-1, c] = O[:, r - n, c]
+    return ab
+
+
+def solve_block_tridiagonal(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Solve ``H x = g`` for the symmetric positive-definite block-tridiagonal ``H`` (see
+    :func:`to_banded`) by banded Cholesky, O(T n^3). Returns ``x`` shaped like ``g`` (T, n)."""
+    T, n, _ = D.shape
+    ab = to_banded(D, O)
+    factor = cholesky_banded(ab, lower=True, check_finite=False)
+    x = cho_solve_banded((factor, True), g.reshape(-1), check_finite=False)
+    return x.reshape(T, n)
+
+
+def _retract(st: SmootherState, dx: np.ndarray, step: float) -> SmootherState:
+    dq = quat.from_rotvec(step * dx[:, _TH])
+    return SmootherState(
+        quat=quat.normalize(quat.multiply(st.quat, dq)),
+        velocity=st.velocity + step * dx[:, _V],
+        gyro_bias=st.gyro_bias + step * dx[:, _BG],
+        acc_bias=st.acc_bias + step * dx[:, _BA],
+    )
+
+
+def integrate_gyro(samples: ImuSamples, q0: np.ndarray) -> np.ndarray:
+    """Plain integration ``q_{t+1} = q_t o exp([0, tau_t w_t / 2])`` from ``q0`` (T, 4)."""
+    dq = quat.from_rotvec(np.diff(samples.ts)[:, None] * samples.gyro[:-1])
+    out = np.empty((len(samples), 4))
+    out[0] = quat.normalize(np.asarray(q0, dtype=np.float64))
+    # sequential product; chunked cumulative product keeps it fast and accurate
+    for t in range(dq.shape[0]):
+        out[t + 1] = quat.multiply(out[t], dq[t])
+    return quat.normalize(out)
+
+
+class Smoother:
+    """Gauss-Newton smoother; step-wise like the PGD optimizer (``run(n)``, ``trajectory``).
+
+    Args:
+        samples: calibrated IMU samples (gyro rad/s, acc g, body frame), at least 2.
+        q0: (4,) initial orientation wxyz body -> world (tilt from the accelerometer).
+        params: :class:`SmootherParams` (defaults: the project's one setting).
+        q_init: optional (T, 4) initial trajectory (default: gyro integration from ``q0``).
+    """
+
+    def __init__(self, samples: ImuSamples, q0: np.ndarray,
+                 params: SmootherParams | None = None, q_init: np.ndarray | None = None) -> None:
+        self.params = params or SmootherParams()
+        self.params.validate()
+        T = len(samples)
+        if T < 2:
+            raise DataError(samples.source, "the smoother needs at least 2 samples")
+        if not (np.isfinite(samples.gyro).all() and np.isfinite(samples.acc).all()):
+            raise DataError(samples.source, "non-finite IMU samples")
+        if np.any(np.diff(samples.ts) <= 0):
+            raise DataError(samples.source, "timestamps must be strictly increasing")
+        q0 = quat.normalize(np.asarray(q0, dtype=np.float64))
+        self._pb = _build_problem(samples, q0, self.params)
+        qi = integrate_gyro(samples, q0) if q_init is None else quat.normalize(q_init)
+        z = np.zeros((T, 3))
+        self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy(),
+                                   acc_bias=z.copy())
+        self.cost_history: list[float] = [_cost(self._pb, self.state, self.params)]
+        self.iterations = 0
+        self.converged = False
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """(T, 4) current orientation estimate, wxyz body -> world."""
+        return self.state.quat
+
+    def step(self) -> float:
+        """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
+        p = self.params
+        D, O, g = _normal_equations(self._pb, self.state, p)
+        try:
+            dx = solve_block_tridiagonal(D, O, -g)
+        except LinAlgError as err:  # pragma: no cover - the priors keep H positive definite
+            raise EstimationError(f"smoother: normal equations not positive definite ({err})")
+        c0 = self.cost_history[-1]
+        step = 1.0
+        for _ in range(8):
+            trial = _retract(self.state, dx, step)
+            c = _cost(self._pb, trial, p)
+            if np.isfinite(c) and c <= c0:
+                break
+            step *= 0.5
+        else:
+            self.converged = True
+            return c0
+        self.state = trial
+        self.iterations += 1
+        self.cost_history.append(c)
+        if (c0 - c) <= p.tol * max(c0, 1e-300):
+            self.converged = True
+        return c
+
+    def run(self, n: int | None = None) -> SmootherResult:
+        """Run up to ``n`` (default ``params.max_iterations``) iterations or until converged."""
+        n = self.params.max_iterations if n is None else n
+        t0 = time.perf_counter()
+        for _ in range(n):
+            if self.converged:
+                break
+            self.step()
+        if not np.isfinite(self.state.quat).all():
+            raise EstimationError("smoother: non-finite trajectory")
+        return SmootherResult(state=self.state, cost_history=list(self.cost_history),
+                              iterations=self.iterations, seconds=time.perf_counter() - t0)
+
+
+def smooth(samples: ImuSamples, q0: np.ndarray, params: SmootherParams | None = None,
+           **overrides: float) -> SmootherResult:
+    """Run the smoother to convergence. ``overrides`` replace fields of ``params``."""
+    params = params or SmootherParams()
+    if overrides:
+        params = replace(params, **overrides)
+    return Smoother(samples, q0, params).run()
