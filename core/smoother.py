@@ -458,7 +458,8 @@ class Smoother:
         try:
             dx = solve_block_tridiagonal(D, O, -g)
         except LinAlgError as err:  # pragma: no cover - the priors keep H positive definite
-            raise EstimationError(f"smoother: normal equations not positive definite ({err})")
+            raise EstimationError(
+                f"smoother: normal equations not positive definite ({err})") from err
         c0 = self.cost_history[-1]
         step = 1.0
         for _ in range(8):
