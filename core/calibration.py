@@ -377,8 +377,8 @@ def detect_saturation(
     min_run: int = 8,
     min_ratio: float = 3.0,
     min_offset_counts: float = 6.0,
-    hold_run: int = 25,
-    hold_tol_counts: float = 1.0,
+    hold_run: int = 20,
+    hold_tol_counts: float = 0.5,
 ) -> tuple[np.ndarray, list[tuple[int, float]]]:
     """Saturation mask of gyro counts (body axis order, (N, 3)).
 
@@ -649,6 +649,47 @@ def calibrate(
 # Fitting against VICON
 
 
+def _dejitter(ts: np.ndarray, half: int = 4) -> np.ndarray:
+    """De-jittered timestamps: local linear fit over 2 * half + 1 frames (in frame index).
+
+    VICON stamps jitter by several ms around a regular 100 Hz. The fit is exact for a regular
+    time base (also at the ends) and is done separately on each segment between gaps longer
+    than 2.5 median steps (NaN dropouts), so a gap is never smeared into its neighbours.
+    """
+    ts = np.asarray(ts, dtype=np.float64)
+    out = ts.copy()
+    if ts.shape[0] < 3:
+        return out
+    d = np.diff(ts)
+    cuts = np.flatnonzero(d > 2.5 * np.median(d)) + 1
+    for seg in np.split(np.arange(ts.shape[0]), cuts):
+        n = seg.shape[0]
+        if n < 3:
+            continue
+        t = ts[seg]
+        i = np.arange(n, dtype=np.float64)
+        lo = np.clip(np.arange(n) - half, 0, n)
+        hi = np.clip(np.arange(n) + half + 1, 0, n)
+
+        def csum(x: np.ndarray) -> np.ndarray:
+            return np.concatenate([[0.0], np.cumsum(x)])
+
+        c1, ci, ct, cii, cit = (
+            csum(np.ones(n)),
+            csum(i),
+            csum(t - t[0]),
+            csum(i * i),
+            csum(i * (t - t[0])),
+        )
+        s1, si, st = c1[hi] - c1[lo], ci[hi] - ci[lo], ct[hi] - ct[lo]
+        sii, sit = cii[hi] - cii[lo], cit[hi] - cit[lo]
+        den = s1 * sii - si * si
+        slope = np.where(den > 0, (s1 * sit - si * st) / np.where(den > 0, den, 1.0), 0.0)
+        icpt = (st - slope * si) / s1
+        out[seg] = t[0] + icpt + slope * i
+    return out
+
+
 def _clean_vicon(vicon: Vicon) -> tuple[np.ndarray, np.ndarray]:
     """Finite frames, sorted, with de-jittered timestamps -> (ts (M,), quat (M, 4))."""
     ts = np.asarray(vicon.ts, dtype=np.float64)
@@ -659,10 +700,7 @@ def _clean_vicon(vicon: Vicon) -> tuple[np.ndarray, np.ndarray]:
     ts, R = ts[order], R[order]
     if ts.shape[0] < 20:
         raise DataError(vicon.source, "fewer than 20 valid VICON frames")
-    # VICON stamps jitter by several ms around a regular 100 Hz; a centered moving mean over
-    # 9 frames keeps a linear time base exact and divides the jitter by 3.
-    tsm = _moving_mean(ts[:, None], 9)[:, 0]
-    tsm[:4], tsm[-4:] = ts[:4], ts[-4:]
+    tsm = _dejitter(ts)
     keep = np.concatenate([[True], np.diff(tsm) > 1e-6])
     q = quat.from_matrix(R[keep])
     # make the sequence sign-continuous
@@ -912,8 +950,10 @@ def fit_calibration_detailed(
         qb = quat.slerp(vts, p["vq"], tb)
         y = quat.to_rotvec(quat.multiply(quat.conjugate(qa), qb))
         dts = np.diff(ts)
+        c0 = counts[:, 3:6] - p["bias"]
+        # trapezoid rule: centred in time (a forward rectangle would lag by half a step)
         cs = np.vstack(
-            [np.zeros((1, 3)), np.cumsum((counts[:-1, 3:6] - p["bias"]) * dts[:, None], axis=0)]
+            [np.zeros((1, 3)), np.cumsum(0.5 * (c0[:-1] + c0[1:]) * dts[:, None], axis=0)]
         )
         x = cs[idx + k] - cs[idx]
         good = np.isfinite(y).all(axis=1)

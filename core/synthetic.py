@@ -1,0 +1,547 @@
+"""The synthetic rig: a known, smooth hand-rotated trajectory and what the course's sensors see.
+
+:func:`make_rig` builds, deterministically per seed and with no download:
+
+* a ground-truth orientation (body -> world, wxyz): level and at rest for ``static_s``
+  seconds, then a yaw sweep of ``yaw_sweep_deg`` (default 400 deg, so a camera on body +x
+  paints a full panorama) with roll / pitch excursions of about +-30 deg (sums of sinusoids
+  under smooth envelopes, so the angular velocity is smooth);
+* raw IMU counts in the course's (7, N) layout through the *inverse* of a calibration (channel
+  order, signs, scales, accelerometer bias; a constant gyro bias near the calibration's), with
+  white noise like the real sets' static noise, 10-bit quantisation and clipping (channels with
+  a negative bias live in the sign-flipped range -1023..0, like the shared copies' ax, ay),
+  jittering 6-14 ms time steps, a unix-like start time, optional gyro saturation;
+* VICON at 100 Hz (rotations body -> world, small noise, a few short NaN dropout runs,
+  starting slightly before / after the IMU);
+* camera frames at ``camera_rate_hz`` rendered from an equirectangular world image (one of the
+  CC0 Poly Haven panoramas shipped inside the viser wheel) with
+  :func:`core.panorama.render.render_camera_frames`.
+
+:func:`write_rig` writes the course layout (``imu/imuRawN.p``, ``vicon/viconRotN.p``,
+``cam/camN.p``) with plain pickles the project's safe loader reads back.
+
+Conventions: quaternions wxyz body -> world; body x forward (camera axis), y left, z up; world
+z up; the accelerometer reads ``R^T (e3 + a_lin)`` in g (+1 g on the up axis at rest).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from core import quaternion as quat
+from core.calibration import Calibration, default_calibration
+from core.data import Camera, RawImu, Trajectory, Vicon
+from core.errors import DataError, OutputExistsError
+
+#: World images that ship in the viser wheel (``viser/_assets/hdri``).
+WORLD_IMAGES = (
+    "st_fagans_interior_1k.jpg",
+    "empty_warehouse_01_1k.jpg",
+    "studio_small_03_1k.jpg",
+    "potsdamer_platz_1k.jpg",
+)
+DEFAULT_WORLD = "st_fagans_interior_1k.jpg"
+
+#: Unix time of the first IMU sample is ``START_UNIX + U(0, 1e6)`` s.
+START_UNIX = 1.3e9
+
+
+def _hdri_dir() -> Path:
+    try:
+        import viser
+    except ImportError as err:  # pragma: no cover - viser is a dependency
+        raise DataError("viser", "viser is not installed; it ships the world images") from err
+    return Path(viser.__file__).resolve().parent / "_assets" / "hdri"
+
+
+def list_world_images() -> list[str]:
+    """Names of the equirectangular images available in the installed viser wheel."""
+    d = _hdri_dir()
+    return sorted(p.name for p in d.glob("*.jpg")) if d.is_dir() else []
+
+
+def load_world_image(name: str = DEFAULT_WORLD) -> np.ndarray:
+    """An equirectangular world image ``(H, W, 3)`` uint8 RGB (2:1, row 0 = straight up).
+
+    ``name`` is a file name in viser's ``_assets/hdri`` folder (see :func:`list_world_images`)
+    or a path to any image file.
+    """
+    import cv2
+
+    p = Path(name)
+    if not p.is_file():
+        p = _hdri_dir() / name
+    if not p.is_file():
+        raise DataError(
+            name, f"world image not found (available: {', '.join(list_world_images()) or 'none'})"
+        )
+    bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise DataError(p, "cannot decode the world image")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+# --------------------------------------------------------------------------------------------
+# Motion
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _smootherstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * x * (x * (6.0 * x - 15.0) + 10.0)
+
+
+@dataclass(frozen=True)
+class Motion:
+    """The analytic ground-truth motion (times in seconds relative to the first IMU sample).
+
+    Roll and pitch are sums of sinusoids under a smooth envelope; yaw is the integral of a
+    positive, smoothly ramped rate (plus an optional fast spin burst that saturates the gyro).
+    """
+
+    static_s: float
+    yaw_base: float  # rad/s
+    yaw_terms: tuple[tuple[float, float, float], ...]  # (amp rad/s, freq Hz, phase)
+    roll_terms: tuple[tuple[float, float, float], ...]  # (amp rad, freq Hz, phase)
+    pitch_terms: tuple[tuple[float, float, float], ...]
+    acc_terms: tuple[tuple[float, float, float, int], ...]  # (amp g, freq, phase, world axis)
+    spin: tuple[float, float, float] | None  # (centre s, width s, peak rad/s) yaw burst
+    ramp_s: float = 0.25
+    envelope_s: float = 2.0
+    grid_dt: float = 1e-3
+    t_end: float = 0.0
+    _yaw_grid: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
+
+    def yaw_rate(self, t: np.ndarray) -> np.ndarray:
+        """d yaw / dt in rad/s."""
+        t = np.asarray(t, dtype=np.float64)
+        u = t - self.static_s
+        r = np.full_like(t, self.yaw_base)
+        for a, f, ph in self.yaw_terms:
+            r = r + a * np.sin(2 * math.pi * f * u + ph)
+        r = r * _smoothstep(u / self.ramp_s)
+        if self.spin is not None:
+            c, w, peak = self.spin
+            r = r + peak * np.exp(-0.5 * ((t - c) / w) ** 2)
+        return r
+
+    def _sines(self, t: np.ndarray, terms: tuple[tuple[float, float, float], ...]) -> np.ndarray:
+        u = np.asarray(t, dtype=np.float64) - self.static_s
+        s = np.zeros_like(u)
+        for a, f, ph in terms:
+            s = s + a * (np.sin(2 * math.pi * f * u + ph) - math.sin(ph))
+        return s * _smootherstep(u / self.envelope_s)
+
+    def yaw(self, t: np.ndarray) -> np.ndarray:
+        """Yaw (rad), the integral of :meth:`yaw_rate` from 0 (a fine-grid integral)."""
+        t = np.asarray(t, dtype=np.float64)
+        g = self._yaw_grid
+        i = np.clip(np.floor(t / self.grid_dt).astype(np.int64), 0, g.shape[0] - 1)
+        t0 = i * self.grid_dt
+        tt = np.maximum(t, 0.0)
+        # midpoint rule on the partial step (error ~ dt^3 * yaw''' / 24 per step)
+        return g[i] + (tt - t0) * self.yaw_rate(0.5 * (t0 + tt))
+
+    def rpy(self, t: np.ndarray) -> np.ndarray:
+        """(N, 3) ZYX Euler angles (roll, pitch, yaw) in radians."""
+        t = np.asarray(t, dtype=np.float64)
+        return np.stack(
+            [self._sines(t, self.roll_terms), self._sines(t, self.pitch_terms), self.yaw(t)], -1
+        )
+
+    def quat(self, t: np.ndarray) -> np.ndarray:
+        """(N, 4) orientation wxyz body -> world."""
+        return quat.from_euler_zyx(self.rpy(t))
+
+    def omega_body(self, t: np.ndarray) -> np.ndarray:
+        """(N, 3) body-frame angular velocity in rad/s (exact ZYX kinematics)."""
+        t = np.asarray(t, dtype=np.float64)
+        h = 1e-5
+        rp = (self.rpy(t + h)[:, :2] - self.rpy(t - h)[:, :2]) / (2 * h)
+        roll, pitch = self._sines(t, self.roll_terms), self._sines(t, self.pitch_terms)
+        droll, dpitch, dyaw = rp[:, 0], rp[:, 1], self.yaw_rate(t)
+        sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
+        return np.stack(
+            [droll - dyaw * sp, dpitch * cr + dyaw * sr * cp, -dpitch * sr + dyaw * cr * cp], -1
+        )
+
+    def lin_acc_world(self, t: np.ndarray) -> np.ndarray:
+        """(N, 3) linear acceleration of the IMU in the world frame, g."""
+        t = np.asarray(t, dtype=np.float64)
+        u = t - self.static_s
+        a = np.zeros((t.shape[0], 3))
+        env = _smootherstep(u / self.envelope_s)
+        for amp, f, ph, ax in self.acc_terms:
+            a[:, ax] += amp * np.sin(2 * math.pi * f * u + ph) * env
+        return a
+
+
+def _make_motion(
+    rng: np.random.Generator,
+    duration_s: float,
+    static_s: float,
+    yaw_sweep_deg: float,
+    tilt_deg: float,
+    saturation: bool,
+    spin_peak_rad_s: float,
+) -> Motion:
+    t_motion = max(duration_s - static_s, 1.0)
+
+    def terms(amps_deg: list[float], freqs: list[float]) -> tuple[tuple[float, float, float], ...]:
+        return tuple(
+            (
+                math.radians(a) * rng.uniform(0.8, 1.2),
+                f * rng.uniform(0.8, 1.25),
+                rng.uniform(0, 2 * math.pi),
+            )
+            for a, f in zip(amps_deg, freqs, strict=True)
+        )
+
+    k = tilt_deg / 30.0
+    roll = terms([18 * k, 8 * k, 3 * k], [0.09, 0.27, 0.6])
+    pitch = terms([20 * k, 9 * k, 3 * k], [0.07, 0.21, 0.5])
+    base = math.radians(yaw_sweep_deg) / t_motion
+    yaw_terms = (
+        (0.5 * base, rng.uniform(0.05, 0.09), rng.uniform(0, 2 * math.pi)),
+        (0.3 * base, rng.uniform(0.2, 0.35), rng.uniform(0, 2 * math.pi)),
+    )
+    acc_terms = tuple(
+        (rng.uniform(0.01, 0.03), rng.uniform(0.4, 1.5), rng.uniform(0, 2 * math.pi), ax)
+        for ax in (0, 1, 2)
+    )
+    spin = None
+    if saturation:
+        spin = (static_s + 0.55 * t_motion, 0.12, spin_peak_rad_s)
+    m = Motion(
+        static_s=static_s,
+        yaw_base=base,
+        yaw_terms=yaw_terms,
+        roll_terms=roll,
+        pitch_terms=pitch,
+        acc_terms=acc_terms,
+        spin=spin,
+    )
+    # yaw on a fine grid from t = 0 (trapezoid; the rate is smooth)
+    n = int(math.ceil((duration_s + 2.0) / m.grid_dt)) + 2
+    tg = np.arange(n) * m.grid_dt
+    r = m.yaw_rate(tg)
+    yaw = np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * m.grid_dt)])
+    object.__setattr__(m, "_yaw_grid", yaw)
+    object.__setattr__(m, "t_end", float(duration_s))
+    return m
+
+
+# --------------------------------------------------------------------------------------------
+# Rig
+
+
+@dataclass(frozen=True)
+class SyntheticRig:
+    """A synthetic recording with its ground truth.
+
+    Attributes:
+        raw_imu: the IMU in course form (unix seconds, (N, 6) float counts, file order).
+        vicon: VICON (M valid frames, NaN dropouts already removed; ``n_dropped`` of them).
+        camera: camera frames (K, 240, 320, 3) uint8 at ``camera.ts``, or None.
+        truth: true orientation at the IMU timestamps (wxyz body -> world).
+        calibration: the calibration whose inverse produced the counts.
+        gyro_bias_counts: (3,) true gyro zero-rate counts, body axis order.
+        gyro_bias_rad_s: (3,) the same expressed in rad/s (0 if the bias equals the
+            calibration's default).
+        truth_gyro: (N, 3) true body angular velocity at the IMU times, rad/s.
+        truth_acc: (N, 3) true specific force at the IMU times, g.
+        gyro_saturated: (N, 3) bool, True where a gyro count was clipped.
+        static_samples: IMU samples before the motion starts.
+        static_s: seconds of the static start.
+        vicon_raw_ts: (M0,) VICON timestamps as written (including the NaN frames).
+        vicon_raw_rots: (M0, 3, 3) VICON rotations as written (NaN in dropouts).
+        vicon_clock_offset_s: t_vicon = t_imu + offset (0 by default).
+        world_image: name of the world image of the camera.
+        seed: the seed.
+        motion: the analytic motion (``motion.quat(t - t0)`` evaluates the truth anywhere).
+    """
+
+    raw_imu: RawImu
+    vicon: Vicon
+    camera: Camera | None
+    truth: Trajectory
+    calibration: Calibration
+    gyro_bias_counts: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    truth_gyro: np.ndarray
+    truth_acc: np.ndarray
+    gyro_saturated: np.ndarray
+    static_samples: int
+    static_s: float
+    vicon_raw_ts: np.ndarray
+    vicon_raw_rots: np.ndarray
+    vicon_clock_offset_s: float
+    world_image: str
+    seed: int
+    motion: Motion = field(repr=False)
+
+    def orientation_at(self, ts: np.ndarray) -> np.ndarray:
+        """True orientation (N, 4) wxyz at IMU-clock unix times ``ts``."""
+        return self.motion.quat(np.asarray(ts, dtype=np.float64) - self.raw_imu.ts[0])
+
+
+def _quantise(x: np.ndarray, negative: np.ndarray) -> np.ndarray:
+    """Round to counts and clip to the 10-bit range (-1023..0 for sign-flipped channels)."""
+    q = np.round(x)
+    lo = np.where(negative, -1023.0, 0.0)
+    hi = np.where(negative, 0.0, 1023.0)
+    return np.clip(q, lo, hi)
+
+
+def make_rig(
+    seed: int = 0,
+    *,
+    duration_s: float = 40.0,
+    rate_hz: float = 100.0,
+    static_s: float = 3.0,
+    yaw_sweep_deg: float = 400.0,
+    tilt_deg: float = 30.0,
+    saturation: bool = False,
+    gyro_range_dps: float = 400.0,
+    spin_peak_dps: float = 600.0,
+    with_camera: bool = True,
+    camera_rate_hz: float = 17.0,
+    camera_start_s: float = 3.0,
+    world_image: str = DEFAULT_WORLD,
+    calibration: Calibration | None = None,
+    gyro_noise_counts: float = 0.55,
+    acc_noise_counts: float = 0.3,
+    gyro_bias_offset_counts: float = 1.5,
+    lin_acc: bool = True,
+    vicon_rate_hz: float = 100.0,
+    vicon_noise_deg: float = 0.05,
+    vicon_dropouts: int = 3,
+    vicon_clock_offset_s: float = 0.0,
+    vicon_ts_jitter_s: float = 0.0,
+) -> SyntheticRig:
+    """Build a synthetic recording (deterministic per ``seed``; < 1 s without camera).
+
+    Args:
+        seed: random seed (trajectory shape, noise, biases, dropouts, time steps).
+        duration_s: IMU recording length, seconds.
+        rate_hz: mean IMU rate; time steps are uniform in [0.6, 1.4] / rate_hz (6-14 ms).
+        static_s: seconds at rest (level, yaw 0) at the start.
+        yaw_sweep_deg: total yaw turned after the static start (>= 360 for a full panorama).
+        tilt_deg: scale of the roll / pitch excursions (about +-tilt_deg).
+        saturation: add a fast yaw spin burst (``spin_peak_dps``) beyond the gyro range.
+        gyro_range_dps: gyro amplifier range; counts beyond zero-rate +- this are clipped.
+        with_camera: render camera frames (needs :mod:`core.panorama.render`).
+        camera_rate_hz: camera frame rate; frames start ``camera_start_s`` after the IMU.
+        world_image: world panorama (see :func:`load_world_image`).
+        calibration: calibration whose inverse makes the counts (default: the shipped one).
+        gyro_noise_counts, acc_noise_counts: white noise std in counts (before rounding).
+        gyro_bias_offset_counts: the true gyro bias differs from the calibration's default
+            by U(-x, x) counts per axis.
+        lin_acc: add small linear accelerations (+-0.01-0.03 g) while moving.
+        vicon_rate_hz, vicon_noise_deg: VICON rate and rotation noise (deg, per axis std).
+        vicon_dropouts: number of short NaN runs (2-12 frames) in VICON.
+        vicon_clock_offset_s: t_vicon = t_imu + offset in the written VICON timestamps.
+        vicon_ts_jitter_s: uniform +- jitter of the VICON timestamps (the real files show
+            several ms); frames themselves stay regular.
+    """
+    if duration_s <= static_s + 1.0:
+        raise DataError("synthetic", "duration_s must exceed static_s by at least 1 s")
+    if rate_hz <= 0 or camera_rate_hz <= 0 or vicon_rate_hz <= 0:
+        raise DataError("synthetic", "rates must be positive")
+    calib = default_calibration() if calibration is None else calibration
+    rng = np.random.default_rng(seed)
+    motion = _make_motion(
+        rng,
+        duration_s,
+        static_s,
+        yaw_sweep_deg,
+        tilt_deg,
+        saturation,
+        math.radians(spin_peak_dps),
+    )
+
+    # IMU time base: jittering steps, unix-like start
+    n_est = int(duration_s * rate_hz * 1.5) + 10
+    steps = rng.uniform(0.6, 1.4, n_est) / rate_hz
+    t_rel = np.concatenate([[0.0], np.cumsum(steps)])
+    t_rel = t_rel[t_rel <= duration_s]
+    t0 = START_UNIX + float(np.round(rng.uniform(0, 1e6), 6))
+    ts = t0 + t_rel
+    n = t_rel.shape[0]
+
+    q_true = motion.quat(t_rel)
+    w_true = motion.omega_body(t_rel)
+    g_world = np.array([0.0, 0.0, 1.0])
+    f_world = g_world + (motion.lin_acc_world(t_rel) if lin_acc else 0.0)
+    a_true = quat.rotate(quat.conjugate(q_true), f_world)
+
+    gb = np.asarray(calib.gyro_bias) + rng.uniform(
+        -gyro_bias_offset_counts, gyro_bias_offset_counts, 3
+    )
+    counts = calib.counts_from_si(w_true, a_true, gyro_bias=gb)
+    gch, ach = list(calib.gyro_channels), list(calib.acc_channels)
+    counts[:, gch] += rng.normal(0.0, gyro_noise_counts, (n, 3))
+    counts[:, ach] += rng.normal(0.0, acc_noise_counts, (n, 3))
+    # gyro amplifier range: zero-rate +- gyro_range_dps
+    lim = math.radians(gyro_range_dps) / np.abs(np.asarray(calib.gyro_scale))
+    gyro_c = counts[:, gch]
+    sat = (gyro_c > gb + lim) | (gyro_c < gb - lim)
+    counts[:, gch] = np.clip(gyro_c, gb - lim, gb + lim)
+    bias_all = np.empty(6)
+    bias_all[ach] = calib.acc_bias
+    bias_all[gch] = gb
+    counts = _quantise(counts, bias_all < 0)
+    counts[:, gch] = np.clip(counts[:, gch], np.floor(gb - lim), np.ceil(gb + lim))
+    sat |= (counts[:, gch] <= 0) | (counts[:, gch] >= 1023) | (counts[:, gch] <= -1023)
+    raw = RawImu(source=f"synthetic(seed={seed})/imu", ts=ts, counts=counts)
+
+    # VICON: regular frames, starting slightly before / after the IMU
+    v_start = rng.uniform(-0.4, 0.4)
+    v_stop = duration_s + rng.uniform(-0.4, 0.4)
+    tv_true = v_start + np.arange(0.0, v_stop - v_start, 1.0 / vicon_rate_hz)
+    qv = motion.quat(tv_true)
+    if vicon_noise_deg > 0:
+        qv = quat.multiply(
+            qv,
+            quat.from_rotvec(rng.normal(0, math.radians(vicon_noise_deg), (tv_true.shape[0], 3))),
+        )
+    Rv = quat.to_matrix(qv)
+    valid = np.ones(tv_true.shape[0], bool)
+    lo_i = int(np.searchsorted(tv_true, static_s + 1.0))
+    for _ in range(vicon_dropouts):
+        if tv_true.shape[0] - lo_i < 20:
+            break
+        a = int(rng.integers(lo_i, tv_true.shape[0] - 15))
+        valid[a : a + int(rng.integers(2, 13))] = False
+    Rv[~valid] = np.nan
+    tv_written = t0 + tv_true + vicon_clock_offset_s
+    if vicon_ts_jitter_s > 0:
+        tv_written = tv_written + rng.uniform(
+            -vicon_ts_jitter_s, vicon_ts_jitter_s, tv_written.shape[0]
+        )
+        tv_written = np.maximum.accumulate(tv_written + np.arange(tv_written.shape[0]) * 1e-9)
+    vicon = Vicon(
+        source=f"synthetic(seed={seed})/vicon",
+        ts=tv_written[valid],
+        rots=Rv[valid],
+        n_dropped=int((~valid).sum()),
+    )
+
+    camera = None
+    if with_camera:
+        from core.panorama.render import render_camera_frames
+
+        tc = np.arange(camera_start_s, duration_s - 0.2, 1.0 / camera_rate_hz)
+        tc = tc + rng.uniform(-0.003, 0.003, tc.shape[0])
+        world = load_world_image(world_image)
+        Rc = quat.to_matrix(motion.quat(tc))
+        # fill the course's (H, W, 3, K) layout through a (K, H, W, 3) view
+        probe = render_camera_frames(
+            world, Rc[:1], rng=np.random.default_rng(0), exposure_jitter=0.0, noise_std=0.0
+        )
+        h, w = probe.shape[1:3]
+        store = np.empty((h, w, 3, tc.shape[0]), dtype=np.uint8)
+        view = np.moveaxis(store, -1, 0)
+        render_camera_frames(world, Rc, rng=np.random.default_rng(seed + 7919), out=view)
+        camera = Camera(source=f"synthetic(seed={seed})/cam", ts=t0 + tc, frames=view)
+
+    nominal_gb = np.asarray(calib.gyro_bias)
+    return SyntheticRig(
+        raw_imu=raw,
+        vicon=vicon,
+        camera=camera,
+        truth=Trajectory(ts=ts, quat=q_true),
+        calibration=calib,
+        gyro_bias_counts=gb,
+        gyro_bias_rad_s=(gb - nominal_gb) * np.asarray(calib.gyro_scale),
+        truth_gyro=w_true,
+        truth_acc=a_true,
+        gyro_saturated=sat,
+        static_samples=int(np.searchsorted(t_rel, static_s)),
+        static_s=float(static_s),
+        vicon_raw_ts=tv_written,
+        vicon_raw_rots=Rv,
+        vicon_clock_offset_s=float(vicon_clock_offset_s),
+        world_image=world_image,
+        seed=int(seed),
+        motion=motion,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Writing the course layout
+
+
+def rig_paths(out_dir: str | os.PathLike[str], name: str = "1") -> dict[str, Path]:
+    """Files :func:`write_rig` writes: ``imu``, ``vicon``, ``cam`` -> path."""
+    d = Path(out_dir)
+    return {
+        "imu": d / "imu" / f"imuRaw{name}.p",
+        "vicon": d / "vicon" / f"viconRot{name}.p",
+        "cam": d / "cam" / f"cam{name}.p",
+    }
+
+
+def _write_bytes(path: Path, data: bytes, force: bool) -> None:
+    try:
+        from core.io import atomic_write_bytes
+    except ImportError:  # core.io not available: same semantics here
+        atomic_write_bytes = None
+    if atomic_write_bytes is not None:
+        atomic_write_bytes(path, data, force=force)
+        return
+    if path.exists() and not force:
+        raise OutputExistsError(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def write_rig(
+    rig: SyntheticRig, out_dir: str | os.PathLike[str], name: str = "1", *, force: bool = False
+) -> dict[str, Path]:
+    """Write the rig in the course layout under ``out_dir``; returns the written paths.
+
+    ``imu/imuRaw<name>.p``: (7, N) float64 (unix time, six raw channels);
+    ``vicon/viconRot<name>.p``: dict ``rots`` (3, 3, M) float64 with NaN dropouts, ``ts`` (1, M);
+    ``cam/cam<name>.p`` (only with a camera): dict ``cam`` (H, W, 3, K) uint8, ``ts`` (1, K).
+    Pickle protocol 2 of plain numpy arrays and dicts. Refuses to overwrite any existing file
+    unless ``force`` (checked for all files before anything is written).
+    """
+    paths = rig_paths(out_dir, name)
+    if rig.camera is None:
+        paths.pop("cam")
+    if not force:
+        for p in paths.values():
+            if p.exists():
+                raise OutputExistsError(p)
+    for p in paths.values():
+        p.parent.mkdir(parents=True, exist_ok=True)
+    imu = np.vstack([rig.raw_imu.ts[None, :], rig.raw_imu.counts.T]).astype(np.float64)
+    _write_bytes(paths["imu"], pickle.dumps(np.ascontiguousarray(imu), protocol=2), force)
+    vic = {
+        "rots": np.ascontiguousarray(np.moveaxis(rig.vicon_raw_rots, 0, -1)),
+        "ts": rig.vicon_raw_ts[None, :].astype(np.float64),
+    }
+    _write_bytes(paths["vicon"], pickle.dumps(vic, protocol=2), force)
+    if rig.camera is not None:
+        frames = rig.camera.frames
+        base = frames.base if frames.base is not None else None
+        cam = (
+            base
+            if isinstance(base, np.ndarray) and base.shape == frames.shape[1:] + frames.shape[:1]
+            else np.ascontiguousarray(np.moveaxis(frames, 0, -1))
+        )
+        data = {"cam": cam, "ts": rig.camera.ts[None, :].astype(np.float64)}
+        _write_bytes(paths["cam"], pickle.dumps(data, protocol=4), force)
+    return paths
