@@ -28,6 +28,7 @@ size limit raises :class:`core.errors.SizeLimitError` before anything is read.
 from __future__ import annotations
 
 import collections
+import io
 import math
 import os
 import pickle
@@ -490,15 +491,26 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
     fd, _size = _open_regular(p, limit)
     with os.fdopen(fd, "rb") as fh:
         try:
-            unpickler = RestrictedUnpickler(fh, encoding="latin1", errors="strict")
+            # Read the (size-checked) file first: length fields inside a hostile stream can
+            # then never make the unpickler allocate more than the file holds.
+            data = fh.read(limit + 1)
+        except OSError as err:
+            raise DataError(p, f"cannot read: {err.strerror or err}") from None
+    if len(data) > limit:
+        raise SizeLimitError(p, f"file grew above the limit of {limit} bytes while reading")
+    with io.BytesIO(data) as stream:
+        del data
+        try:
+            unpickler = RestrictedUnpickler(stream, encoding="latin1", errors="strict")
             obj = unpickler.load()
             return _finish(obj, {}, 0)
         except _Refused as err:
             raise DataError(p, str(err)) from None
         except EOFError:
             raise DataError(p, "truncated pickle (ran out of data)") from None
-        except MemoryError:
-            raise SizeLimitError(p, "not enough memory to load this pickle") from None
+        except MemoryError:  # a length field asking for more than memory: corrupt or hostile
+            raise DataError(p, "not a valid pickle (a length field exceeds available memory)"
+                            ) from None
         except RecursionError:
             raise DataError(p, "pickle nested too deeply") from None
         except Exception as err:  # noqa: BLE001 - every malformed stream becomes one DataError
