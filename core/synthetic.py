@@ -328,6 +328,7 @@ def make_rig(
     vicon_dropouts: int = 3,
     vicon_clock_offset_s: float = 0.0,
     vicon_ts_jitter_s: float = 0.0,
+    progress: bool = False,
 ) -> SyntheticRig:
     """Build a synthetic recording (deterministic per ``seed``; < 1 s without camera).
 
@@ -353,6 +354,7 @@ def make_rig(
         vicon_clock_offset_s: t_vicon = t_imu + offset in the written VICON timestamps.
         vicon_ts_jitter_s: uniform +- jitter of the VICON timestamps (the real files show
             several ms); frames themselves stay regular.
+        progress: show a progress bar while rendering the camera frames.
     """
     if duration_s <= static_s + 1.0:
         raise DataError("synthetic", "duration_s must exceed static_s by at least 1 s")
@@ -429,7 +431,9 @@ def make_rig(
         tv_written = tv_written + rng.uniform(
             -vicon_ts_jitter_s, vicon_ts_jitter_s, tv_written.shape[0]
         )
-        tv_written = np.maximum.accumulate(tv_written + np.arange(tv_written.shape[0]) * 1e-9)
+        # sorted (the association frame <-> stamp shifts by a few ms, as in the real files),
+        # ties broken so the stamps stay strictly increasing
+        tv_written = np.sort(tv_written) + np.arange(tv_written.shape[0]) * 1e-7
     vicon = Vicon(
         source=f"synthetic(seed={seed})/vicon",
         ts=tv_written[valid],
@@ -452,7 +456,9 @@ def make_rig(
         h, w = probe.shape[1:3]
         store = np.empty((h, w, 3, tc.shape[0]), dtype=np.uint8)
         view = np.moveaxis(store, -1, 0)
-        render_camera_frames(world, Rc, rng=np.random.default_rng(seed + 7919), out=view)
+        render_camera_frames(
+            world, Rc, rng=np.random.default_rng(seed + 7919), out=view, progress=progress
+        )
         camera = Camera(source=f"synthetic(seed={seed})/cam", ts=t0 + tc, frames=view)
 
     nominal_gb = np.asarray(calib.gyro_bias)
