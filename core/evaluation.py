@@ -220,15 +220,17 @@ def estimate_clock_offset(
     *,
     max_offset: float = 0.5,
     rate_hz: float = 200.0,
+    span: int = 4,
 ) -> float:
     """Clock offset (seconds, VICON clock minus estimate clock) by cross-correlating rates.
 
     The angular-rate magnitude of the IMU side (``quat_or_gyro`` is either the (N, 4) estimate
-    or the (N, 3) gyro in rad/s, both at ``ts``) and of VICON (finite-differenced rotations) are
-    resampled on a common ``rate_hz`` grid; the lag within ``+-max_offset`` seconds that
-    maximises their normalised correlation is returned (parabolic sub-sample refinement). The
-    result can be passed as ``clock_offset`` to :func:`evaluate_vicon`; it is not applied by
-    default.
+    or the (N, 3) gyro in rad/s, both at ``ts``) and of VICON (central differences over
+    ``2 * span`` frames, :func:`core.calibration.vicon_body_rates`; the IMU side is smoothed
+    over the same time span) are resampled on a common ``rate_hz`` grid; the lag within
+    ``+-max_offset`` seconds that maximises their normalised correlation is returned (parabolic
+    sub-sample refinement). The result can be passed as ``clock_offset`` to
+    :func:`evaluate_vicon`; it is not applied by default.
     """
     ts = np.asarray(ts, dtype=np.float64)
     x = np.asarray(quat_or_gyro, dtype=np.float64)
@@ -238,16 +240,19 @@ def estimate_clock_offset(
         t_imu, w_imu = ts, x
     else:
         raise DataError("estimate", f"expected (N, 4) quaternions or (N, 3) rates, got {x.shape}")
-    vts = np.asarray(vicon.ts, dtype=np.float64)
-    rots = np.asarray(vicon.rots, dtype=np.float64)
-    ok = np.isfinite(vts) & np.isfinite(rots).all(axis=(1, 2))
-    if ok.sum() < 3:
-        raise DataError(vicon.source, "fewer than 3 valid VICON frames; cannot estimate offset")
-    t_vic, w_vic = angular_rate_from_quat(vts[ok], Q.from_matrix(rots[ok]))
-    m_imu = np.linalg.norm(w_imu, axis=1)
+    from core.calibration import vicon_body_rates
+
+    t_vic, w_vic = vicon_body_rates(vicon, span=span)  # central differences, NaN frames skipped
     m_vic = np.linalg.norm(w_vic, axis=1)
     good = np.isfinite(m_vic)
     t_vic, m_vic = t_vic[good], m_vic[good]
+    if t_vic.shape[0] < 3:
+        raise DataError(vicon.source, "too few valid VICON frames to estimate a clock offset")
+    # smooth the IMU side over the same time span as the VICON central difference
+    m_imu = np.linalg.norm(w_imu, axis=1)
+    win = 2.0 * span * float(np.median(np.diff(t_vic)))
+    k = 2 * int(round(0.5 * win / float(np.median(np.diff(t_imu))))) + 1  # odd: no shift
+    m_imu = np.convolve(m_imu, np.ones(k) / k, mode="same")
     lo, hi = max(t_imu[0], t_vic[0]), min(t_imu[-1], t_vic[-1])
     if hi - lo <= 2.0 * max_offset:
         raise DataError(vicon.source, "IMU and VICON overlap too short to estimate a clock offset")

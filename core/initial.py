@@ -39,7 +39,10 @@ def initial_orientation(samples: ImuSamples, static_end: int | None = None) -> n
     """Initial orientation ``(4,)`` wxyz body -> world: tilt from gravity, yaw 0.
 
     Averages the accelerometer (g, body frame) over the first ``static_end`` samples (default
-    ``samples.static_end``; if that is 0, the first ``FALLBACK_SECONDS`` seconds) and returns the
+    ``samples.static_end``; if that is 0 -- BROAD trials, or a calibration that found no rest --
+    the static start is detected from the gyro with
+    :func:`core.calibration.detect_static_period` on the rates expressed in nominal ADC counts,
+    and if there is none, the first ``FALLBACK_SECONDS`` seconds are used) and returns the
     roll/pitch rotation for which the predicted gravity direction ``R^T e3`` equals the mean
     acceleration's direction. Yaw is unobservable from gravity and set to 0.
     """
@@ -47,8 +50,14 @@ def initial_orientation(samples: ImuSamples, static_end: int | None = None) -> n
     if n == 0:
         raise DataError(samples.source, "no IMU samples")
     k = samples.static_end if static_end is None else int(static_end)
+    ts = np.asarray(samples.ts, dtype=np.float64)
     if k <= 0:
-        ts = np.asarray(samples.ts, dtype=np.float64)
+        from core.calibration import GYRO_NOMINAL_SCALE, detect_static_period
+
+        gyro = np.asarray(samples.gyro, dtype=np.float64)
+        if gyro.shape == (n, 3) and np.all(np.isfinite(gyro)):
+            k = detect_static_period(ts, gyro / GYRO_NOMINAL_SCALE)
+    if k <= 0:
         k = int(np.searchsorted(ts, ts[0] + FALLBACK_SECONDS, side="right"))
     k = max(1, min(k, n))
     acc = np.asarray(samples.acc[:k], dtype=np.float64)
