@@ -85,6 +85,9 @@ BROAD_GRAVITY = 9.81
 ROTATION_TOLERANCE = 1e-3
 #: Largest ``| |q| - 1 |`` accepted in a saved trajectory / BROAD reference (then renormalised).
 UNIT_NORM_TOLERANCE = 1e-5
+#: Largest ``|t|`` accepted for a timestamp, in seconds (about the year 5138 in unix time);
+#: larger values are almost always milli/micro/nanoseconds.
+MAX_ABS_TIME = 1e11
 #: Largest number of arrays in an ``.npz`` input.
 MAX_NPZ_MEMBERS = 64
 
@@ -268,7 +271,16 @@ def _timestamps(source: str, name: str, value: Any, n: int) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(ts))
     if bad.size:
         raise DataError(source, f"{name} is not finite (NaN or inf) at sample {bad[0]}")
+    _time_range(source, name, ts)
     return ts
+
+
+def _time_range(source: str, name: str, ts: np.ndarray, finite_only: bool = False) -> None:
+    t = ts[np.isfinite(ts)] if finite_only else ts
+    big = np.flatnonzero(np.abs(t) > MAX_ABS_TIME)
+    if big.size:
+        raise DataError(source, f"{name} has |t| = {abs(t[big[0]]):.3g} s at sample {big[0]}, "
+                        f"above {MAX_ABS_TIME:.0e} s; timestamps must be seconds (ms / us / ns?)")
 
 
 def _strictly_increasing(source: str, name: str, ts: np.ndarray,
@@ -357,6 +369,7 @@ def _vicon_from_object(source: str, obj: Any, limits: Limits) -> Vicon:
         raise DataError(source, f"'ts' has shape {raw_ts.shape}; expected (1, {m}) to match "
                         f"{m} frames")
     ts = np.asarray(raw_ts, dtype=np.float64).reshape(m)
+    _time_range(source, "'ts'", ts, finite_only=True)
     mats = np.moveaxis(np.asarray(rots, dtype=np.float64), 2, 0)  # (M, 3, 3)
     valid = np.isfinite(mats).all(axis=(1, 2)) & np.isfinite(ts)
     with np.errstate(all="ignore"):
@@ -670,6 +683,7 @@ def _check_trajectory(source: str, ts: Any, quat: Any) -> Trajectory:
     bad = np.flatnonzero(~np.isfinite(t))
     if bad.size:
         raise DataError(source, f"'ts' is not finite (NaN or inf) at sample {bad[0]}")
+    _time_range(source, "'ts'", t)
     _strictly_increasing(source, "'ts'", t)
     qf = np.asarray(q, dtype=np.float64)
     row = _first_nonfinite_row(qf)

@@ -156,8 +156,10 @@ def test_imu_timestamps_strictly_increasing(tmp_path: Path) -> None:
     data[0, 20] = data[0, 19] - 1.0
     _error(io.load_imu, _pickle(tmp_path / "r.p", data), "sample 20", "decreasing")
     data = _imu_array()
-    data[0] = -1e15 + np.arange(data.shape[1]) * 0.5  # negative and huge, but increasing: fine
+    data[0] = -1e10 + np.arange(data.shape[1]) * 0.5  # negative and large, but increasing: fine
     assert len(io.load_imu(_pickle(tmp_path / "ok.p", data)).ts) == data.shape[1]
+    data[0] = 1.3e18 + np.arange(data.shape[1]) * 1e7  # nanoseconds
+    _error(io.load_imu, _pickle(tmp_path / "ns.p", data), "1.3e+18 s at sample 0", "seconds")
 
 
 def test_mat_is_pointed_to_load_broad(tmp_path: Path) -> None:

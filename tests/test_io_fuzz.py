@@ -81,9 +81,11 @@ def imu_objects(draw: st.DrawFn) -> Any:
     kind = draw(st.sampled_from(["valid", "valid", "array", "dict", "random"]))
     if kind == "valid":  # well-formed (so the success path is exercised), faults come later
         n = max(n, 2)
-        counts = draw(arrays((6, n)))
+        rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+        counts = rng.integers(0, 1024, size=(6, n)).astype(
+            draw(st.sampled_from([np.float64, np.float32, np.int16, np.uint16])))
         if draw(st.booleans()):
-            return np.vstack([_good_ts(draw, n), counts.astype(np.float64)])
+            return np.vstack([_good_ts(draw, n), counts])
         return {"vals": counts, "ts": _good_ts(draw, n)[None]}
     if kind == "array":
         arr = draw(st.one_of(arrays((7, n)), arrays()))
