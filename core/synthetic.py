@@ -231,11 +231,11 @@ def _make_motion(
         acc_terms=acc_terms,
         spin=spin,
     )
-    # yaw on a fine grid from t = 0 (trapezoid; the rate is smooth)
+    # yaw on a fine grid from t = 0 by the midpoint rule, the same rule Motion.yaw uses on the
+    # partial step, so yaw(t) is continuous at the grid nodes
     n = int(math.ceil((duration_s + 2.0) / m.grid_dt)) + 2
-    tg = np.arange(n) * m.grid_dt
-    r = m.yaw_rate(tg)
-    yaw = np.concatenate([[0.0], np.cumsum(0.5 * (r[1:] + r[:-1]) * m.grid_dt)])
+    r = m.yaw_rate((np.arange(n - 1) + 0.5) * m.grid_dt)
+    yaw = np.concatenate([[0.0], np.cumsum(r * m.grid_dt)])
     object.__setattr__(m, "_yaw_grid", yaw)
     object.__setattr__(m, "t_end", float(duration_s))
     return m

@@ -1,0 +1,180 @@
+"""Tests of core.synthetic (the embedded rig) and the ``synth`` CLI."""
+
+from __future__ import annotations
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+
+from app.cli.main import main
+from core import quaternion as quat
+from core.calibration import calibrate, default_calibration
+from core.errors import DataError, OutputExistsError
+from core.io import find_course_sets, load_camera, load_imu, load_vicon
+from core.synthetic import list_world_images, load_world_image, make_rig, write_rig
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return make_rig(0, with_camera=False)
+
+
+def _integrate(ts, gyro, q0):
+    q = np.empty((ts.shape[0], 4))
+    q[0] = q0
+    steps = quat.from_rotvec(gyro[:-1] * np.diff(ts)[:, None])
+    for k in range(ts.shape[0] - 1):
+        q[k + 1] = quat.multiply(q[k], steps[k])
+    return q
+
+
+def test_deterministic_per_seed(rig):
+    again = make_rig(0, with_camera=False)
+    np.testing.assert_array_equal(again.raw_imu.counts, rig.raw_imu.counts)
+    np.testing.assert_array_equal(again.raw_imu.ts, rig.raw_imu.ts)
+    np.testing.assert_array_equal(again.vicon.rots, rig.vicon.rots)
+    other = make_rig(1, with_camera=False)
+    assert not np.array_equal(other.raw_imu.counts[:500], rig.raw_imu.counts[:500])
+
+
+def test_imu_format(rig):
+    ts, c = rig.raw_imu.ts, rig.raw_imu.counts
+    assert 1.3e9 <= ts[0] < 1.31e9
+    dt = np.diff(ts)
+    assert dt.min() >= 0.006 - 1e-6 and dt.max() <= 0.014 + 1e-6
+    assert abs(ts[-1] - ts[0] - 40.0) < 0.02
+    assert c.shape == (ts.shape[0], 6)
+    np.testing.assert_array_equal(c, np.round(c))  # quantised
+    cal = rig.calibration
+    for ch in range(6):
+        bias = (cal.acc_bias + cal.gyro_bias)[
+            (cal.acc_channels + cal.gyro_channels).index(ch)
+        ]
+        lo, hi = (-1023, 0) if bias < 0 else (0, 1023)
+        assert lo <= c[:, ch].min() and c[:, ch].max() <= hi
+
+
+def test_trajectory_shape(rig):
+    t = rig.raw_imu.ts - rig.raw_imu.ts[0]
+    rpy = np.degrees(quat.to_euler_zyx(rig.truth.quat))
+    still = t < rig.static_s
+    assert np.abs(rpy[still]).max() < 1e-6  # level, yaw 0, at rest
+    assert np.abs(rig.truth_gyro[still]).max() < 1e-9
+    np.testing.assert_allclose(rig.truth_acc[still], [[0, 0, 1]] * int(still.sum()), atol=1e-9)
+    assert rig.motion.yaw(np.array([40.0]))[0] > 2 * math.pi  # a full panorama sweep
+    assert 15 < np.abs(rpy[:, 0]).max() < 50 and 15 < np.abs(rpy[:, 1]).max() < 50
+    rate_limit = math.radians(400) / max(abs(s) for s in rig.calibration.gyro_scale)
+    assert np.abs(rig.truth_gyro).max() < math.radians(400) and rate_limit > 0
+    assert not rig.gyro_saturated.any()
+    # smooth: angular acceleration bounded (hand motion, no jumps)
+    acc = np.diff(rig.truth_gyro, axis=0) / np.diff(rig.truth.ts)[:, None]
+    assert np.abs(acc).max() < 20.0
+
+
+def test_body_rates_match_orientation_kinematics(rig):
+    t = np.linspace(2.5, 39.0, 500)
+    h = 1e-4
+    q0, q1 = rig.motion.quat(t - h / 2), rig.motion.quat(t + h / 2)
+    w = quat.to_rotvec(quat.multiply(quat.conjugate(q0), q1)) / h
+    np.testing.assert_allclose(w, rig.motion.omega_body(t), atol=1e-6)
+
+
+def test_calibrating_recovers_truth(rig):
+    samples, rep = calibrate(rig.raw_imu, rig.calibration)
+    assert abs(rep.static_samples - rig.static_samples) <= 6
+    err_g = samples.gyro - rig.truth_gyro
+    noise = 0.55 * np.abs(np.asarray(rig.calibration.gyro_scale))
+    assert np.all(np.abs(err_g.mean(axis=0)) < 0.2 * noise)
+    assert np.all(err_g.std(axis=0) < 1.5 * noise)
+    err_a = samples.acc - rig.truth_acc
+    assert np.all(np.abs(err_a.mean(axis=0)) < 0.002) and np.all(err_a.std(axis=0) < 0.006)
+
+
+def test_plain_integration_tracks_truth(rig):
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    k1 = int(np.searchsorted(rig.truth.ts, rig.truth.ts[0] + rig.static_s + 6.0))
+    q = _integrate(samples.ts[:k1], samples.gyro[:k1], rig.truth.quat[0])
+    err = np.degrees(quat.angle_between(q, rig.truth.quat[:k1]))
+    moved = np.degrees(quat.angle_between(rig.truth.quat[k1 - 1], rig.truth.quat[0]))
+    assert moved > 30
+    assert err.max() < 1.5, err.max()
+
+
+def test_vicon_dropouts_and_timing(rig):
+    assert rig.vicon.n_dropped > 0
+    assert np.isnan(rig.vicon_raw_rots).any() and np.isfinite(rig.vicon.rots).all()
+    dt = np.diff(rig.vicon.ts)
+    assert abs(np.median(dt) - 0.01) < 1e-6
+    assert abs(rig.vicon.ts[0] - rig.raw_imu.ts[0]) < 0.5
+    # VICON rotations are the truth (plus 0.05 deg noise)
+    q = quat.slerp(rig.truth.ts, rig.truth.quat, rig.vicon.ts)
+    ok = np.isfinite(q).all(axis=1)
+    err = np.degrees(quat.angle_between(q[ok], quat.from_matrix(rig.vicon.rots[ok])))
+    assert np.median(err) < 0.3
+
+
+def test_saturation_option():
+    sat = make_rig(3, with_camera=False, saturation=True)
+    assert sat.gyro_saturated.any()
+    assert np.abs(sat.truth_gyro).max() > math.radians(400)
+
+
+def test_write_and_load_back(tmp_path, rig):
+    paths = write_rig(rig, tmp_path)
+    assert set(paths) == {"imu", "vicon"}
+    raw = load_imu(paths["imu"])
+    np.testing.assert_array_equal(raw.counts, rig.raw_imu.counts)
+    np.testing.assert_array_equal(raw.ts, rig.raw_imu.ts)
+    vic = load_vicon(paths["vicon"])
+    assert vic.n_dropped == rig.vicon.n_dropped > 0  # NaN frames written, dropped at load
+    np.testing.assert_allclose(vic.rots, rig.vicon.rots)
+    with open(paths["vicon"], "rb") as fh:
+        assert pickle.load(fh)["rots"].shape[:2] == (3, 3)
+    with pytest.raises(OutputExistsError):
+        write_rig(rig, tmp_path)
+    write_rig(rig, tmp_path, force=True)
+    sets = find_course_sets(tmp_path)
+    assert [s.name for s in sets] == ["1"] and sets[0].vicon is not None
+
+
+def test_camera_frames(tmp_path):
+    cam_rig = make_rig(2, duration_s=7.0, static_s=2.0, camera_rate_hz=4.0, camera_start_s=3.0)
+    cam = cam_rig.camera
+    assert cam is not None and cam.frames.dtype == np.uint8
+    assert cam.frames.shape[1:] == (240, 320, 3)
+    assert cam.ts[0] - cam_rig.raw_imu.ts[0] > 2.9 and len(cam) >= 12
+    assert cam.frames[0].std() > 5  # a real image, not a constant
+    assert not np.array_equal(cam.frames[0], cam.frames[-1])
+    paths = write_rig(cam_rig, tmp_path, name="7")
+    back = load_camera(paths["cam"])
+    np.testing.assert_array_equal(back.frames, cam.frames)
+    np.testing.assert_allclose(back.ts, cam.ts)
+
+
+def test_world_image():
+    names = list_world_images()
+    assert "st_fagans_interior_1k.jpg" in names
+    img = load_world_image()
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[1] == 2 * img.shape[0]
+    with pytest.raises(DataError):
+        load_world_image("no_such_world.jpg")
+
+
+def test_bad_parameters():
+    with pytest.raises(DataError):
+        make_rig(0, duration_s=2.0, static_s=3.0, with_camera=False)
+    assert default_calibration() == make_rig(0, duration_s=5, with_camera=False).calibration
+
+
+def test_synth_cli(tmp_path, capsys):
+    out = tmp_path / "syn"
+    assert main(["synth", "--out", str(out), "--no-camera", "--duration", "8", "--seed", "3"]) == 0
+    assert "imuRaw1.p" in capsys.readouterr().out
+    raw = load_imu(out / "imu" / "imuRaw1.p")
+    assert abs(raw.ts[-1] - raw.ts[0] - 8.0) < 0.02
+    assert main(["synth", "--out", str(out), "--no-camera", "--duration", "8"]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert main(["synth", "--out", str(out), "--no-camera", "--duration", "8", "--force",
+                 "--quiet"]) == 0
