@@ -1,0 +1,354 @@
+"""``imu-panorama estimate``: orientation trajectory from an IMU file (or the synthetic rig).
+
+Writes ``est.npz`` (``ts`` (N,) the input's own timestamps, ``quat`` (N, 4) wxyz body ->
+world), a JSON report, the roll/pitch/yaw and cost figures, and prints a short summary. BROAD
+``.mat`` trials are recognised by content: their ``opt_quat`` is the reference and the report
+adds BROAD's official errors. All estimation and evaluation math lives in :mod:`core`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.errors import DataError, OutputExistsError
+
+HEADING_NOTE = (
+    "6-D estimator (gyro + accelerometer): heading has no reference, so heading and total "
+    "errors are meaningless; only inclination (tilt) is scored"
+)
+YAW_NOTE = "yaw is unobservable from gravity: it comes from integrating the gyro and drifts"
+
+
+def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentParser:
+    """Register the ``estimate`` subcommand."""
+    from core.estimators import ESTIMATORS
+
+    p = subparsers.add_parser(
+        name, help=help_text, description=help_text + ". BROAD .mat trials are auto-detected.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--imu", type=Path, help="IMU file: course .p / .npz, or a BROAD .mat")
+    src.add_argument("--synthetic", action="store_true",
+                     help="use the embedded synthetic rig (with its VICON) instead of a file")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig")
+    p.add_argument("--vicon", type=Path, help="VICON file to score against")
+    p.add_argument("--method", default="pgd", choices=sorted(ESTIMATORS),
+                   help="estimator")
+    p.add_argument("--iters", type=int, default=None,
+                   help="maximum iterations (default: the method's own)")
+    p.add_argument("--lr", type=float, default=None, help="learning rate alpha")
+    p.add_argument("--tol", type=float, default=None,
+                   help="relative cost-decrease tolerance; 0 = run all iterations")
+    p.add_argument("--calib", type=Path, help="calibration JSON (default: shipped one)")
+    p.add_argument("--clock-offset", default="0",
+                   help="VICON clock minus IMU clock in seconds, or 'auto' to estimate and "
+                        "apply it (it is always estimated and reported)")
+    p.add_argument("--out", type=Path, help="write the trajectory (.npz: ts, quat)")
+    p.add_argument("--report", type=Path, help="write the JSON report")
+    p.add_argument("--plot", type=Path,
+                   help="write roll/pitch/yaw PNG (and <stem>_cost.png beside it)")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.set_defaults(func=run)
+    return p
+
+
+@dataclass
+class Inputs:
+    """Everything loaded for one run."""
+
+    source: str
+    samples: Any  # ImuSamples
+    vicon: Any = None  # Vicon | None
+    broad: Any = None  # BroadTrial | None
+    calibration: dict[str, Any] = field(default_factory=dict)
+    saturation_spans: list[tuple[float, float]] = field(default_factory=list)
+
+
+def _outputs(args: argparse.Namespace) -> list[Path]:
+    from core.plots import cost_plot_path
+
+    outs = [p for p in (args.out, args.report, args.plot) if p is not None]
+    if args.plot is not None:
+        outs.append(cost_plot_path(args.plot))
+    return outs
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse before any work if an output exists (without --force) or its folder is missing."""
+    outs = _outputs(args)
+    if len({p.resolve() for p in outs}) != len(outs):
+        raise DataError("outputs", "--out, --report and --plot must be different files")
+    for p in outs:
+        if p.is_dir():
+            raise DataError(p, "is a directory; cannot write a file there")
+        if p.exists() and not args.force:
+            raise OutputExistsError(p)
+        if not p.parent.is_dir():
+            raise DataError(p, f"directory {p.parent} does not exist")
+
+
+def _load(args: argparse.Namespace) -> Inputs:
+    from core.calibration import Calibration, calibrate, default_calibration
+    from core.io import is_broad, load_broad, load_imu, load_vicon
+    from core.plots import saturation_spans
+
+    calib = Calibration.from_json(args.calib) if args.calib is not None else None
+    if args.synthetic:
+        from core.synthetic import make_rig
+
+        rig = make_rig(seed=args.seed)
+        samples, rep = calibrate(rig.raw_imu, calib if calib is not None else rig.calibration)
+        vicon = rig.vicon if args.vicon is None else load_vicon(args.vicon)
+        return Inputs(f"synthetic rig (seed {args.seed})", samples, vicon=vicon,
+                      calibration=_calibration_summary(rep),
+                      saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated))
+    path = args.imu
+    if not path.exists():
+        raise DataError(path, "no such file")
+    if is_broad(path):
+        if args.calib is not None:
+            raise DataError(args.calib, "BROAD trials are already in SI units; --calib does "
+                            "not apply")
+        trial = load_broad(path)
+        vicon = load_vicon(args.vicon) if args.vicon is not None else None
+        return Inputs(str(path), trial.samples, vicon=vicon, broad=trial,
+                      calibration={"note": "BROAD trial: gyro rad/s and acc m/s^2 converted to "
+                                           "g at load; no ADC calibration", "yaw_note": YAW_NOTE})
+    raw = load_imu(path)
+    samples, rep = calibrate(raw, calib if calib is not None else default_calibration())
+    vicon = load_vicon(args.vicon) if args.vicon is not None else None
+    return Inputs(str(path), samples, vicon=vicon, calibration=_calibration_summary(rep),
+                  saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated))
+
+
+def _calibration_summary(rep: Any) -> dict[str, Any]:
+    d = rep.to_dict() if hasattr(rep, "to_dict") else dict(vars(rep))
+    d.setdefault("yaw_note", YAW_NOTE)
+    return d
+
+
+def _parse_clock_offset(value: str) -> float | None:
+    if value == "auto":
+        return None
+    try:
+        off = float(value)
+    except ValueError:
+        raise DataError("--clock-offset", f"expected seconds or 'auto', got {value!r}") from None
+    if not math.isfinite(off):
+        raise DataError("--clock-offset", f"must be finite, got {value!r}")
+    return off
+
+
+def _jsonable(x: Any) -> Any:
+    """Convert numpy types / tuples / NaN for strict JSON (NaN and inf -> null)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer, int)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+class _Progress:
+    """tqdm bar over iterations, fed by the estimator's progress callback."""
+
+    def __init__(self, enabled: bool, desc: str) -> None:
+        self.bar = None
+        self.enabled = enabled
+        self.desc = desc
+
+    def __call__(self, done: int, total: int, cost: float) -> None:
+        if not self.enabled:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=self.desc, unit="it", leave=False)
+        self.bar.update(done - self.bar.n)
+        self.bar.set_postfix(cost=f"{cost:.4g}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the estimate subcommand; returns 0 (errors are raised as ImuPanoramaError)."""
+    from core import evaluation as ev
+    from core.estimators import estimate
+    from core.initial import initial_orientation
+
+    t_start = time.perf_counter()
+    for name in ("iters",):
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            raise DataError(f"--{name}", f"must be >= 0, got {v}")
+    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
+        raise DataError("--lr", f"must be a positive number, got {args.lr}")
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
+        raise DataError("--tol", f"must be >= 0, got {args.tol}")
+    fixed_offset = _parse_clock_offset(args.clock_offset)
+    _check_outputs(args)
+
+    inp = _load(args)
+    samples = inp.samples
+    q0 = initial_orientation(samples)
+    bar = _Progress(not args.quiet, args.method)
+    try:
+        res = estimate(samples, args.method, q0=q0, iters=args.iters, lr=args.lr, tol=args.tol,
+                       progress=bar)
+    finally:
+        bar.close()
+    integ = res if args.method == "integrate" else estimate(samples, "integrate", q0=q0)
+
+    report: dict[str, Any] = {
+        "input": inp.source,
+        "method": res.method,
+        "n_samples": len(samples),
+        "iterations": res.iterations,
+        "final_cost": res.final_cost,
+        "cost_history": res.cost_history,
+        "term_history": res.term_history,
+        "compile_seconds": res.compile_seconds,
+        "optimize_seconds": res.optimize_seconds,
+        "estimate_seconds": res.seconds,
+        "method_info": res.info,
+        "q0": q0,
+        "calibration": inp.calibration,
+        "yaw_note": YAW_NOTE,
+    }
+
+    vic_metrics = integ_metrics = None
+    if inp.vicon is not None:
+        try:
+            est_off = ev.estimate_clock_offset(res.ts, samples.gyro, inp.vicon)
+        except DataError:
+            est_off = math.nan
+        offset = est_off if fixed_offset is None else fixed_offset
+        if not math.isfinite(offset):
+            offset = 0.0
+        vic_metrics = ev.evaluate_vicon(res.ts, res.quat, inp.vicon, clock_offset=offset)
+        integ_metrics = ev.evaluate_vicon(integ.ts, integ.quat, inp.vicon, clock_offset=offset)
+        report.update(
+            mae_deg=vic_metrics.mae_deg,
+            rmse_deg=vic_metrics.rmse_deg,
+            geodesic_mean_deg=vic_metrics.geodesic_mean_deg,
+            vicon=vic_metrics.to_dict() | {"source": inp.vicon.source,
+                                           "n_dropped_at_load": inp.vicon.n_dropped},
+            clock_offset_estimate_s=est_off,
+            clock_offset_applied_s=offset,
+            integration_vs_vicon=integ_metrics.to_dict(),
+        )
+
+    broad = None
+    if inp.broad is not None:
+        trial = inp.broad
+        broad = ev.broad_errors(res.quat, trial.ref_quat, trial.movement)
+        broad_int = ev.broad_errors(integ.quat, trial.ref_quat, trial.movement)
+        report.update(
+            inclination_rmse_deg=broad["inclination_rmse_deg"],
+            broad=broad | {"note": HEADING_NOTE, "rate_hz": trial.rate_hz},
+            integration_broad=broad_int,
+        )
+
+    grav = ev.gravity_consistency(samples, res.quat)
+    smooth = ev.smoothness(res.ts, res.quat, gyro=samples.gyro)
+    report["checks"] = {"gravity_consistency": grav.to_dict(), "smoothness": smooth.to_dict()}
+
+    if args.out is not None:
+        from core.data import Trajectory
+        from core.io import save_trajectory
+
+        save_trajectory(args.out, Trajectory(ts=res.ts, quat=res.quat), force=args.force)
+    if args.plot is not None:
+        _write_plots(args, inp, res, integ, vic_metrics, integ_metrics)
+    report["seconds"] = time.perf_counter() - t_start
+    if args.report is not None:
+        from core.io import atomic_write_bytes
+
+        text = json.dumps(_jsonable(report), indent=2, allow_nan=False) + "\n"
+        atomic_write_bytes(args.report, text.encode(), force=args.force)
+    if not args.quiet:
+        print(_summary(report, inp, vic_metrics, integ_metrics, broad, grav, smooth))
+    return 0
+
+
+def _write_plots(args: argparse.Namespace, inp: Inputs, res: Any, integ: Any,
+                 vic_metrics: Any, integ_metrics: Any) -> None:
+    from core import evaluation as ev
+    from core import plots
+    from core import quaternion as Q
+
+    series = []
+    t0 = float(res.ts[0])
+    if vic_metrics is not None:
+        vq = Q.from_matrix(inp.vicon.rots)
+        series.append(plots.Series("VICON", inp.vicon.ts - vic_metrics.clock_offset, vq, "k-"))
+        est_q = ev.rotate_yaw(res.quat, math.radians(vic_metrics.yaw_offset_deg))
+        int_q = ev.rotate_yaw(integ.quat, math.radians(integ_metrics.yaw_offset_deg))
+    elif inp.broad is not None:
+        series.append(plots.Series("OMC reference", res.ts, inp.broad.ref_quat, "k-"))
+        est_q, int_q = res.quat, integ.quat
+    else:
+        est_q, int_q = res.quat, integ.quat
+    if res.method != "integrate":
+        series.append(plots.Series("integration", integ.ts, int_q, "--"))
+    series.append(plots.Series(res.method, res.ts, est_q, "-"))
+    fig = plots.plot_rpy(series, t0=t0, spans=inp.saturation_spans,
+                         title=f"{Path(inp.source).name}: {res.method}")
+    plots.save_figure(fig, args.plot, force=args.force)
+    fig = plots.plot_cost(res.cost_history if len(res.cost_history) else [res.final_cost],
+                          res.term_history, title=f"{res.method} cost")
+    plots.save_figure(fig, plots.cost_plot_path(args.plot), force=args.force)
+
+
+def _summary(report: dict[str, Any], inp: Inputs, vic: Any, integ: Any, broad: Any,
+             grav: Any, smooth: Any) -> str:
+    lines = [
+        f"{inp.source}: {report['n_samples']} samples, method {report['method']}, "
+        f"{report['iterations']} iterations, final cost {report['final_cost']:.6g}, "
+        f"{report['seconds']:.2f} s (compile {report['compile_seconds']:.2f} s, "
+        f"iterations {report['optimize_seconds']:.2f} s)",
+    ]
+    if vic is not None:
+        lines.append(f"{'vs VICON [deg]':<16}{'roll':>8}{'pitch':>8}{'yaw':>8}{'geodesic':>10}")
+        for name, m in ((report["method"], vic), ("integration", integ)):
+            lines.append(
+                f"{name + ' MAE':<16}{m.mae_deg['roll']:8.2f}{m.mae_deg['pitch']:8.2f}"
+                f"{m.mae_deg['yaw']:8.2f}{m.geodesic_mean_deg:10.2f}")
+        lines.append(f"{'RMSE':<16}{vic.rmse_deg['roll']:8.2f}{vic.rmse_deg['pitch']:8.2f}"
+                     f"{vic.rmse_deg['yaw']:8.2f}")
+        lines.append(f"  {vic.n_matched} VICON frames matched; initial yaw aligned by "
+                     f"{vic.yaw_offset_deg:+.2f} deg; clock offset applied "
+                     f"{vic.clock_offset:+.3f} s (estimated "
+                     f"{report.get('clock_offset_estimate_s', math.nan):+.3f} s)")
+    if broad is not None:
+        lines.append(f"BROAD RMSE [deg]: inclination {broad['inclination_rmse_deg']:.2f}, "
+                     f"heading {broad['heading_rmse_deg']:.2f}, total "
+                     f"{broad['total_rmse_deg']:.2f} ({broad['n_scored']} movement samples)")
+        lines.append(f"  note: {HEADING_NOTE}")
+    lines.append(f"gravity consistency: mean {grav.mean_deg:.2f} deg, p95 {grav.p95_deg:.2f} deg "
+                 f"over {grav.n_used} low-motion samples; smoothness: max jump "
+                 f"{smooth.max_jump_deg:.2f} deg, {smooth.n_accel_outliers} angular-acceleration "
+                 f"outliers")
+    lines.append(f"note: {YAW_NOTE}")
+    return "\n".join(lines)

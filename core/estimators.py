@@ -1,0 +1,259 @@
+"""One registry of orientation estimators, used by the CLI, ``compare`` and the app.
+
+Every estimator maps calibrated samples (``ts`` s, gyro rad/s, acc g, body frame) and a fixed
+initial orientation ``q0`` (wxyz body -> world; default :func:`core.initial.initial_orientation`)
+to one quaternion per sample, wxyz body -> world (for BROAD: sensor -> ENU).
+
+Add a method with a small edit at the bottom of this file::
+
+    register(EstimatorSpec("name", "one line", run_fn, iterative=False))
+
+or, for a plain ``fn(samples, q0) -> (N, 4)`` function, ``register(from_function(...))``.
+Heavy imports (JAX, optional baseline packages) happen inside the run functions, so importing
+this module is cheap.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from core.data import ImuSamples
+from core.errors import DataError, EstimationError
+
+#: progress(iterations_done, iterations_total, current_cost)
+ProgressFn = Callable[[int, int, float], None]
+
+
+@dataclass(frozen=True)
+class EstimateOptions:
+    """Options passed to an estimator's run function (None = the method's own default).
+
+    Attributes:
+        iters: maximum number of iterations (iterative methods only).
+        lr: learning rate alpha of projected gradient descent (unitless step on the sphere).
+        tol: stop when the relative cost decrease per iteration falls below ``tol``;
+            0 runs all ``iters`` iterations.
+        progress: called after each block of iterations as ``progress(done, total, cost)``.
+        extra: method-specific options (e.g. cost weights), passed through unchanged.
+    """
+
+    iters: int | None = None
+    lr: float | None = None
+    tol: float | None = None
+    progress: ProgressFn | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """What an estimator returns.
+
+    Attributes:
+        method: registry name.
+        ts: (N,) the input's own timestamps, seconds.
+        quat: (N, 4) wxyz body -> world, one row per IMU sample, unit norm.
+        iterations: iterations run (0 for non-iterative methods).
+        final_cost: cost of the returned trajectory (NaN if the method has no cost).
+        cost_history: (iterations + 1,) cost before the first and after each iteration.
+        term_history: per-term weighted cost history, name -> (iterations + 1,).
+        seconds: wall time of the whole estimate (set by :func:`estimate`).
+        compile_seconds: JIT compilation time (0 if none).
+        optimize_seconds: time of the iterations alone (or of the whole method if not
+            iterative).
+        info: method-specific facts (configuration used, divergence, ...), JSON-friendly.
+    """
+
+    method: str
+    ts: np.ndarray
+    quat: np.ndarray
+    iterations: int = 0
+    final_cost: float = math.nan
+    cost_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    term_history: dict[str, np.ndarray] = field(default_factory=dict)
+    seconds: float = 0.0
+    compile_seconds: float = 0.0
+    optimize_seconds: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+RunFn = Callable[[ImuSamples, np.ndarray, EstimateOptions], EstimateResult]
+
+
+@dataclass(frozen=True)
+class EstimatorSpec:
+    """A registered estimator.
+
+    Attributes:
+        name: registry key (``--method`` value).
+        description: one line for help texts and tables.
+        run: ``run(samples, q0, options) -> EstimateResult``.
+        iterative: True if it has iterations / a cost history the app can animate.
+        uses_magnetometer: False for 6-D methods (gyro + accelerometer; heading unobservable).
+    """
+
+    name: str
+    description: str
+    run: RunFn
+    iterative: bool = False
+    uses_magnetometer: bool = False
+
+
+ESTIMATORS: dict[str, EstimatorSpec] = {}
+
+
+def register(spec: EstimatorSpec) -> EstimatorSpec:
+    """Add (or replace) ``spec`` in :data:`ESTIMATORS`; returns it."""
+    ESTIMATORS[spec.name] = spec
+    return spec
+
+
+def from_function(
+    name: str, description: str, fn: Callable[[ImuSamples, np.ndarray], np.ndarray]
+) -> EstimatorSpec:
+    """Wrap a non-iterative ``fn(samples, q0) -> (N, 4)`` as an :class:`EstimatorSpec`."""
+
+    def run(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions) -> EstimateResult:
+        t = time.perf_counter()
+        quat = np.asarray(fn(samples, q0), dtype=np.float64)
+        return EstimateResult(method=name, ts=np.asarray(samples.ts), quat=quat,
+                              optimize_seconds=time.perf_counter() - t)
+
+    return EstimatorSpec(name=name, description=description, run=run)
+
+
+def estimate(
+    samples: ImuSamples,
+    method: str = "pgd",
+    *,
+    q0: np.ndarray | None = None,
+    iters: int | None = None,
+    lr: float | None = None,
+    tol: float | None = None,
+    progress: ProgressFn | None = None,
+    **extra: Any,
+) -> EstimateResult:
+    """Run the estimator ``method`` on ``samples``.
+
+    Args:
+        samples: calibrated IMU samples (``ts`` s, gyro rad/s, acc g, body frame).
+        method: a key of :data:`ESTIMATORS`.
+        q0: (4,) fixed initial orientation wxyz body -> world; default: tilt from the
+            accelerometer over the static start, yaw 0 (:func:`core.initial.initial_orientation`).
+        iters, lr, tol, progress: see :class:`EstimateOptions` (None = method default).
+        **extra: method-specific options.
+
+    Returns:
+        :class:`EstimateResult` with ``seconds`` the wall time of this call (q0 included).
+
+    Raises:
+        DataError: unknown method or unusable samples. EstimationError: non-finite result.
+    """
+    from core.initial import initial_orientation
+
+    t_start = time.perf_counter()
+    spec = ESTIMATORS.get(method)
+    if spec is None:
+        raise DataError("method", f"unknown estimator {method!r}; choose one of "
+                        f"{', '.join(sorted(ESTIMATORS))}")
+    if len(samples) < 2:
+        raise DataError(samples.source, "need at least 2 IMU samples to estimate")
+    q0 = initial_orientation(samples) if q0 is None else np.asarray(q0, dtype=np.float64)
+    if q0.shape != (4,) or not np.all(np.isfinite(q0)) or np.linalg.norm(q0) == 0:
+        raise DataError("q0", f"initial orientation must be a finite (4,) quaternion, got {q0}")
+    q0 = q0 / np.linalg.norm(q0)
+    options = EstimateOptions(iters=iters, lr=lr, tol=tol, progress=progress, extra=dict(extra))
+    res = spec.run(samples, q0, options)
+    quat = np.asarray(res.quat, dtype=np.float64)
+    if quat.shape != (len(samples), 4) or not np.all(np.isfinite(quat)):
+        raise EstimationError(f"{samples.source}: estimator {method!r} produced no finite "
+                              f"(N, 4) trajectory (got shape {quat.shape})")
+    quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
+    return EstimateResult(
+        method=method,
+        ts=np.asarray(samples.ts, dtype=np.float64),
+        quat=quat,
+        iterations=int(res.iterations),
+        final_cost=float(res.final_cost),
+        cost_history=np.asarray(res.cost_history, dtype=np.float64),
+        term_history={k: np.asarray(v, dtype=np.float64) for k, v in res.term_history.items()},
+        seconds=time.perf_counter() - t_start,
+        compile_seconds=float(res.compile_seconds),
+        optimize_seconds=float(res.optimize_seconds),
+        info=dict(res.info),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Built-in methods
+
+
+def _run_integrate(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
+                   ) -> EstimateResult:
+    from core.integration import integrate
+
+    t = time.perf_counter()
+    quat = np.asarray(integrate(samples, q0), dtype=np.float64)
+    return EstimateResult(method="integrate", ts=np.asarray(samples.ts), quat=quat,
+                          optimize_seconds=time.perf_counter() - t)
+
+
+def _run_pgd(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions) -> EstimateResult:
+    """Projected gradient descent on the seed's cost (equal weights by default)."""
+    import dataclasses
+
+    from core.optimizer import PGDConfig, PGDOptimizer
+
+    names = {f.name for f in dataclasses.fields(PGDConfig)}
+    changes: dict[str, Any] = {}
+    for key, value in (("iters", options.iters), ("lr", options.lr), ("tol", options.tol)):
+        if value is not None:
+            changes[key] = value
+    for key, value in options.extra.items():
+        if key not in names:
+            raise DataError("options", f"unknown PGD option {key!r}; known: {sorted(names)}")
+        changes[key] = value
+    unknown = set(changes) - names
+    if unknown:
+        raise DataError("options", f"PGD has no option(s) {sorted(unknown)}")
+    config = dataclasses.replace(PGDConfig(), **changes)
+    opt = PGDOptimizer(samples, q0, config)
+    total = int(config.iters)
+    done = 0
+    while done < total and not opt.stopped:
+        step = min(int(getattr(config, "chunk", 10)), total - done)
+        n = opt.run(step)
+        done = opt.iterations
+        if options.progress is not None:
+            hist = opt.cost_history
+            options.progress(done, total, float(hist[-1]) if len(hist) else math.nan)
+        if n == 0:
+            break
+    if opt.diverged and not np.all(np.isfinite(opt.trajectory)):
+        raise EstimationError(f"{samples.source}: PGD diverged at learning rate {config.lr}")
+    hist = np.asarray(opt.cost_history, dtype=np.float64)
+    return EstimateResult(
+        method="pgd",
+        ts=np.asarray(samples.ts),
+        quat=np.asarray(opt.trajectory, dtype=np.float64),
+        iterations=int(opt.iterations),
+        final_cost=float(hist[-1]) if hist.size else math.nan,
+        cost_history=hist,
+        term_history={k: np.asarray(v) for k, v in getattr(opt, "term_history", {}).items()},
+        compile_seconds=float(opt.compile_seconds),
+        optimize_seconds=float(opt.optimize_seconds),
+        info={"config": dataclasses.asdict(config), "diverged": bool(opt.diverged)},
+    )
+
+
+register(EstimatorSpec(
+    "integrate", "plain gyro integration q_{t+1} = q_t o exp([0, tau_t w_t / 2])",
+    _run_integrate))
+register(EstimatorSpec(
+    "pgd", "projected gradient descent on the seed's cost (motion + gravity, equal weights)",
+    _run_pgd, iterative=True))

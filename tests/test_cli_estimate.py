@@ -1,0 +1,186 @@
+"""End-to-end tests of ``imu-panorama estimate`` (synthetic rig; shared sets when present)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.cli.main import main
+from core import plots
+from core.plots import saturation_spans
+
+REPO = Path(__file__).resolve().parents[1]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def run_cli(args: list[str], capsys) -> tuple[int, str, str]:
+    code = main(["estimate", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture(scope="module")
+def synthetic_run(tmp_path_factory):
+    """One PGD run on the synthetic rig writing every output (shared by several tests)."""
+    d = tmp_path_factory.mktemp("synthetic")
+    paths = {"out": d / "est.npz", "report": d / "report.json", "plot": d / "rpy.png"}
+    code = main(["estimate", "--synthetic", "--quiet", "--out", str(paths["out"]),
+                 "--report", str(paths["report"]), "--plot", str(paths["plot"])])
+    return code, paths
+
+
+def test_synthetic_run_writes_trajectory_report_and_plots(synthetic_run):
+    code, paths = synthetic_run
+    assert code == 0
+    with np.load(paths["out"]) as z:
+        ts, quat = z["ts"], z["quat"]
+    assert ts.ndim == 1 and quat.shape == (ts.shape[0], 4)
+    assert np.all(np.diff(ts) > 0) and ts[0] > 1e8  # the input's own (unix-like) timestamps
+    assert np.allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-9)
+    rpy_png = paths["plot"].read_bytes()
+    cost_png = (paths["plot"].parent / "rpy_cost.png").read_bytes()
+    assert rpy_png.startswith(PNG_MAGIC) and cost_png.startswith(PNG_MAGIC)
+
+
+def test_report_has_the_required_keys(synthetic_run):
+    _, paths = synthetic_run
+    rep = json.loads(paths["report"].read_text())
+    for key in ("method", "iterations", "final_cost", "cost_history", "seconds",
+                "compile_seconds", "optimize_seconds", "mae_deg", "rmse_deg",
+                "geodesic_mean_deg", "calibration", "checks"):
+        assert key in rep, key
+    assert rep["method"] == "pgd"
+    assert set(rep["mae_deg"]) == {"roll", "pitch", "yaw"} == set(rep["rmse_deg"])
+    assert rep["iterations"] == len(rep["cost_history"]) - 1 or \
+        rep["iterations"] == len(rep["cost_history"])
+    assert rep["seconds"] >= rep["optimize_seconds"] > 0
+    assert rep["final_cost"] <= rep["cost_history"][0]
+    # the synthetic rig is easy: PGD tilt well below integration's, within a couple degrees
+    assert rep["mae_deg"]["roll"] < 2.0 and rep["mae_deg"]["pitch"] < 2.0
+    integ = rep["integration_vs_vicon"]["mae_deg"]
+    assert rep["mae_deg"]["roll"] + rep["mae_deg"]["pitch"] < integ["roll"] + integ["pitch"]
+    cal = rep["calibration"]
+    assert cal["static_samples"] > 0 and "yaw" in cal["yaw_note"].lower()
+    assert "gyro_bias_counts" in cal and "saturation_runs" in cal
+    g = rep["checks"]["gravity_consistency"]
+    assert g["n_used"] > 0 and g["median_deg"] < 5.0
+    assert rep["checks"]["smoothness"]["max_jump_deg"] < 5.0
+
+
+def test_refuses_to_overwrite_without_force(synthetic_run, capsys):
+    _, paths = synthetic_run
+    before = paths["out"].read_bytes()
+    code, _, err = run_cli(["--synthetic", "--method", "integrate", "--quiet",
+                            "--out", str(paths["out"])], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and "exists" in err and str(paths["out"]) in err
+    assert paths["out"].read_bytes() == before
+
+
+def test_force_overwrites_and_integrate_method(tmp_path, capsys):
+    out, rep = tmp_path / "est.npz", tmp_path / "r.json"
+    out.write_bytes(b"old")
+    code, stdout, _ = run_cli(["--synthetic", "--method", "integrate", "--out", str(out),
+                               "--report", str(rep), "--force"], capsys)
+    assert code == 0
+    assert out.read_bytes() != b"old"
+    r = json.loads(rep.read_text())
+    assert r["method"] == "integrate" and r["iterations"] == 0
+    assert "roll" in stdout and "VICON" in stdout  # human summary table
+
+
+def test_bad_file_exits_2_with_one_line(tmp_path, capsys):
+    bad = tmp_path / "imuRaw9.p"
+    bad.write_bytes(b"this is not a pickle")
+    code, _, err = run_cli(["--imu", str(bad), "--quiet"], capsys)
+    assert code == 2
+    assert err.count("\n") == 1 and str(bad) in err and "Traceback" not in err
+    code, _, err = run_cli(["--imu", str(tmp_path / "missing.p"), "--quiet"], capsys)
+    assert code == 2 and err.count("\n") == 1 and "missing.p" in err
+
+
+def test_bad_options_exit_2(tmp_path, capsys):
+    for args in (["--lr", "-1"], ["--tol", "nan"], ["--iters", "-3"],
+                 ["--clock-offset", "soon"]):
+        code, _, err = run_cli(["--synthetic", "--quiet", *args], capsys)
+        assert code == 2 and err.count("\n") == 1, args
+    code, _, err = run_cli(["--synthetic", "--quiet", "--out", str(tmp_path / "no" / "e.npz")],
+                           capsys)
+    assert code == 2 and "does not exist" in err
+
+
+def test_console_script_bad_file_has_no_traceback(tmp_path):
+    bad = tmp_path / "imu.npz"
+    bad.write_bytes(b"PK\x03\x04 truncated zip")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.run([sys.executable, "-m", "app.cli.main", "estimate", "--imu", str(bad)],
+                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+
+
+# ---------------------------------------------------------------------------- plot helpers
+
+
+def test_saturation_spans():
+    ts = np.arange(10.0)
+    sat = np.zeros((10, 3), bool)
+    sat[2:4, 0] = True
+    sat[3:5, 2] = True
+    sat[9, 1] = True
+    assert saturation_spans(ts, sat) == [(2.0, 4.0), (9.0, 9.0)]
+    assert saturation_spans(ts, None) == []
+    assert saturation_spans(ts, np.zeros(10, bool)) == []
+
+
+def test_save_figure_refuses_overwrite(tmp_path):
+    t = np.linspace(0, 5, 50)
+    q = np.tile([1.0, 0, 0, 0], (50, 1))
+    fig = plots.plot_rpy([plots.Series("a", t, q)], spans=[(1.0, 2.0)])
+    p = plots.save_figure(fig, tmp_path / "f.png")
+    assert p.read_bytes().startswith(PNG_MAGIC)
+    from core.errors import OutputExistsError
+
+    with pytest.raises(OutputExistsError):
+        plots.save_figure(plots.plot_cost([3.0, 2.0, 1.0], {"motion": [1, 0.5, 0.2]}), p)
+    assert plots.cost_plot_path(tmp_path / "rpy.png").name == "rpy_cost.png"
+
+
+# --------------------------------------------------------------------------- shared data
+
+
+@pytest.mark.shared_data
+def test_shared_set_1_roll_pitch_mae(ece276a_dir, tmp_path, capsys):
+    rep = tmp_path / "r1.json"
+    code, out, err = run_cli(["--imu", str(ece276a_dir / "imu" / "imuRaw1.p"),
+                              "--vicon", str(ece276a_dir / "vicon" / "viconRot1.p"),
+                              "--quiet", "--report", str(rep)], capsys)
+    assert code == 0, err
+    r = json.loads(rep.read_text())
+    assert r["mae_deg"]["roll"] <= 2.0 and r["mae_deg"]["pitch"] <= 2.0
+    integ = r["integration_vs_vicon"]["mae_deg"]
+    assert r["mae_deg"]["roll"] < integ["roll"] and r["mae_deg"]["pitch"] < integ["pitch"]
+    assert r["calibration"]["static_samples"] > 0
+
+
+@pytest.mark.shared_data
+@pytest.mark.slow
+def test_broad_trial_report(broad_dir, tmp_path, capsys):
+    trial = sorted(broad_dir.glob("01_*.mat"))[0]
+    out, rep = tmp_path / "b.npz", tmp_path / "b.json"
+    code, stdout, err = run_cli(["--imu", str(trial), "--out", str(out), "--report", str(rep)],
+                                capsys)
+    assert code == 0, err
+    r = json.loads(rep.read_text())
+    assert math.isfinite(r["inclination_rmse_deg"]) and r["inclination_rmse_deg"] < 10.0
+    assert "heading" in r["broad"]["note"] and "meaningless" in r["broad"]["note"]
+    with np.load(out) as z:
+        assert z["quat"].shape[0] == r["n_samples"]
+    assert "inclination" in stdout
