@@ -48,22 +48,16 @@ def _check_world(world_rgb: np.ndarray) -> np.ndarray:
 class _Renderer:
     """Precomputed rays + padded world image; :meth:`view` renders one noise-free frame.
 
-    Longitude is taken as ``phase = atan2(-y, x)`` in ``[0, 2pi)`` (cv2.phase, fast), i.e.
-    ``column = W (0.5 + phase / 2pi) mod W``; the world image is stored with its columns
-    starting at ``floor(W/2) - pad`` so that this needs no modulo. Rows use the colatitude
-    ``atan2(rho, z)`` in ``[0, pi]``: ``row = H colat / pi``.
+    ``lon = atan2(y, x)``, column ``W (0.5 - lon / 2pi)``; rows from the colatitude
+    ``atan2(rho, z)`` in ``[0, pi]`` (``rho = hypot(x, y)``): ``row = H colat / pi``.
     """
 
     def __init__(self, world_rgb: np.ndarray, camera: Camera | None) -> None:
         self.camera = camera if camera is not None else PinholeCamera()
-        padded = pad_world(world_rgb)  # columns -pad .. W+pad-1
-        self.h, self.w = padded.shape[0] - 2 * _PAD, padded.shape[1] - 2 * _PAD
-        self.start = self.w // 2 - _PAD  # first world column stored
-        cols = np.arange(self.start, self.start + self.w + 2 * _PAD) % self.w + _PAD
-        self.world = np.ascontiguousarray(padded[:, cols])
+        self.world = pad_world(world_rgb)  # columns -pad .. W+pad-1, rows likewise
+        self.h, self.w = self.world.shape[0] - 2 * _PAD, self.world.shape[1] - 2 * _PAD
         rays = self.camera.rays().reshape(-1, 3).T  # (3, h*w) body rays
         self.rays = np.ascontiguousarray(rays.astype(np.float32))
-        self.flip = np.diag([1.0, -1.0, 1.0]).astype(np.float32)
         n = self.rays.shape[1]
         self._xyz = np.empty((3, n), dtype=np.float32)
         self._rho = np.empty(n, dtype=np.float32)
@@ -74,14 +68,13 @@ class _Renderer:
         R = np.asarray(R, dtype=np.float64)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)):
             raise DataError("rotation", f"expected a finite (3, 3) matrix, got {R.shape}")
-        # world rays with y negated: rows (x, -y, z), each contiguous
-        np.matmul(self.flip @ R.astype(np.float32), self.rays, out=self._xyz)
-        x, ny, z = self._xyz
-        cv2.phase(x, ny, angle=self._mx)  # atan2(-y, x) in [0, 2pi) = -lon mod 2pi
-        cv2.magnitude(x, ny, magnitude=self._rho)
-        cv2.phase(z, self._rho, angle=self._my)  # colatitude in [0, pi]
-        self._mx *= np.float32(self.w / (2 * math.pi))
-        self._mx += np.float32(self.w / 2.0 - 0.5 - self.start)
+        np.matmul(R.astype(np.float32), self.rays, out=self._xyz)  # d_w = R d_body
+        x, y, z = self._xyz
+        np.arctan2(y, x, out=self._mx)  # lon
+        cv2.magnitude(x, y, magnitude=self._rho)
+        np.arctan2(self._rho, z, out=self._my)  # colatitude
+        self._mx *= np.float32(-self.w / (2 * math.pi))
+        self._mx += np.float32(self.w / 2.0 - 0.5 + _PAD)
         self._my *= np.float32(self.h / math.pi)
         self._my += np.float32(_PAD - 0.5)
         hw = (self.camera.height, self.camera.width)

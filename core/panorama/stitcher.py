@@ -1,0 +1,329 @@
+"""Incremental panorama stitcher (inverse mapping per frame footprint).
+
+``Stitcher(projection, camera, blend).add(frame, R)`` places one camera frame with its body ->
+world rotation ``R`` (3, 3) on the panorama; :meth:`Stitcher.image` returns the RGBA panorama so
+far (alpha = coverage), at any moment.
+
+Design (see docs/panorama.md): for every frame only its *footprint* in the panorama is visited.
+The footprint's bounding box comes from the frame's border rays (unwrapped in longitude, so it
+may wrap around lon = +-pi and is then split in two boxes; if a pole is inside the view the box
+spans all columns up to that pole). For the pixels of the box the frame coordinates ``(u, v)``
+of ``R^T d_w`` are evaluated exactly on a coarse grid (every 4 panorama pixels, using the
+separable grid ``d_w = (cos lat cos lon, cos lat sin lon, sin lat)``) and upsampled bilinearly
+(error ~0.01 frame pixel). The frame is then sampled bilinearly with ``cv2.remap``: with
+``blend="last"`` directly into the
+panorama (``BORDER_TRANSPARENT`` leaves pixels the frame does not see untouched), with
+``blend="mean"`` as premultiplied ``(w r, w g, w b, w)`` added to float accumulators, ``w``
+the tent weight ``(1-|x|)(1-|y|)`` of the distance from the frame centre. Inverse mapping
+leaves no holes by construction; memory is the panorama plus one frame footprint.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core.errors import DataError
+
+from .camera import Camera, PinholeCamera
+from .projection import TWO_PI, Equirectangular, Projection
+
+BLENDS = ("last", "mean")
+
+#: border samples per image edge used to bound a frame's footprint
+_BORDER_N = 48
+#: footprint safety margin, panorama pixels
+_MARGIN_PX = 2
+#: remap maps are evaluated exactly every _MAP_STEP panorama pixels and upsampled
+_MAP_STEP = 4
+#: directions further off the optical axis than 80 degrees are never sampled
+_COS_MAX_OFF_AXIS = math.cos(math.radians(80.0))
+_SENTINEL = -1.0e6
+
+
+@dataclass(frozen=True)
+class Box:
+    """A footprint box of panorama pixels: rows ``[r0, r1)``, columns ``[c0, c1)``."""
+
+    r0: int
+    r1: int
+    c0: int
+    c1: int
+
+
+class Stitcher:
+    """Incremental stitcher: ``add(frame, R)``, ``image()``, ``coverage``, ``preview()``.
+
+    Args:
+        projection: :class:`Equirectangular` (default 1920x960) or :class:`Cylindrical`.
+        camera: :class:`PinholeCamera` (default) or :class:`AngularCamera`; frames must be
+            ``(camera.height, camera.width, 3)`` uint8 RGB.
+        blend: ``"last"`` (the last frame wins, bilinear sample) or ``"mean"`` (weighted mean,
+            weight falls linearly to 0 at the frame border, so seams soften).
+
+    Thread safety: one writer at a time (the app's worker thread); ``image()`` / ``preview()``
+    may be called between ``add`` calls from the same thread or under the caller's lock.
+    """
+
+    def __init__(self, projection: Projection | None = None, camera: Camera | None = None,
+                 blend: str = "last") -> None:
+        if blend not in BLENDS:
+            raise ValueError(f"unknown blend {blend!r} (one of {', '.join(BLENDS)})")
+        self.projection: Projection = projection if projection is not None else Equirectangular()
+        self.camera: Camera = camera if camera is not None else PinholeCamera()
+        self.blend = blend
+        P = self.projection
+        self.height, self.width = P.height, P.width
+        self._row_sr = P.row_solid_angle()
+        self._border = self.camera.border_rays(_BORDER_N)
+        if np.min(self._border[:, 0]) < math.cos(math.radians(70.0)):
+            raise ValueError("camera field of view too wide: border rays must lie within 70 "
+                             "degrees of the optical axis")
+        b = self._border
+        self._border_step = float(np.max(np.arccos(np.clip(
+            np.sum(b * np.roll(b, -1, axis=0), axis=1), -1.0, 1.0))))
+        h, w = self.camera.height, self.camera.width
+        self._buffers: dict[str, np.ndarray] = {}
+        self._src = np.empty((h, w, 4), dtype=np.uint8)
+        self._src[..., 3] = 255
+        if blend == "mean":
+            self._weight = self.camera.centre_weight()
+            self._weight4 = np.repeat(self._weight[..., None], 4, axis=2)
+            # premultiplied (w r, w g, w b, 255 w): the source alpha is 255
+            self._srcf = np.empty((h, w, 4), dtype=np.float32)
+        self.reset()
+
+    # --- state -----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Clear the panorama (keeps geometry and buffers)."""
+        if self.blend == "last":
+            self._rgba = np.zeros((self.height, self.width, 4), dtype=np.uint8)
+        else:
+            self._acc = np.zeros((self.height, self.width, 4), dtype=np.float32)
+        self.frames_added = 0
+        self.frames_outside = 0
+        self._coverage: float | None = 0.0
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the whole sphere (4 pi sr) covered so far, in [0, 1]."""
+        if self._coverage is None:
+            mask = self.coverage_mask()
+            per_row = np.count_nonzero(mask, axis=1)
+            self._coverage = float(per_row @ self._row_sr / (4.0 * math.pi))
+        return self._coverage
+
+    def coverage_mask(self) -> np.ndarray:
+        """(H, W) bool, True where at least one frame contributed."""
+        if self.blend == "last":
+            return self._rgba[..., 3] > 0
+        return self._acc[..., 3] > 0
+
+    # --- adding frames ---------------------------------------------------------------------
+    def add(self, frame: np.ndarray, R: np.ndarray) -> bool:
+        """Place one frame ``(h, w, 3)`` uint8 RGB seen with rotation ``R`` body -> world.
+
+        Returns False if the frame's footprint lies outside the projection (e.g. a cylindrical
+        panorama and a camera looking straight up); such frames count in ``frames_outside``.
+        """
+        frame = self._check(frame, R)
+        boxes = self.footprint(R)
+        if not boxes:
+            self.frames_outside += 1
+            return False
+        Rt = np.asarray(R, dtype=np.float64).T
+        if self.blend == "last":
+            cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
+            for bx in boxes:
+                cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR,
+                          dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
+                          borderMode=cv2.BORDER_TRANSPARENT)
+        else:
+            cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
+            np.multiply(self._src, self._weight4, out=self._srcf)
+            for bx in boxes:
+                warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
+                cv2.remap(self._srcf, self.maps(Rt, bx), None, cv2.INTER_LINEAR, dst=warped,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
+                cv2.add(view, warped, dst=view)
+        self.frames_added += 1
+        self._coverage = None
+        return True
+
+    def warp(self, frame: np.ndarray, R: np.ndarray) -> list[tuple[Box, np.ndarray]]:
+        """The frame resampled on its footprint, without touching the panorama.
+
+        Returns ``[(box, rgba)]`` with ``rgba`` (r1-r0, c1-c0, 4) uint8, alpha 255 where the
+        frame sees the pixel (bilinear sample fully inside the frame), 0 elsewhere.
+        """
+        frame = self._check(frame, R)
+        Rt = np.asarray(R, dtype=np.float64).T
+        cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
+        out = []
+        for bx in self.footprint(R):
+            dst = np.zeros((bx.r1 - bx.r0, bx.c1 - bx.c0, 4), dtype=np.uint8)
+            cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR, dst=dst,
+                      borderMode=cv2.BORDER_TRANSPARENT)
+            out.append((bx, dst))
+        return out
+
+    def _check(self, frame: np.ndarray, R: np.ndarray) -> np.ndarray:
+        h, w = self.camera.height, self.camera.width
+        if frame.shape != (h, w, 3) or frame.dtype != np.uint8:
+            raise DataError("frame", f"expected ({h}, {w}, 3) uint8 for the camera model, got "
+                            f"{frame.shape} {frame.dtype}")
+        if np.shape(R) != (3, 3) or not np.all(np.isfinite(R)):
+            raise DataError("rotation", f"expected a finite (3, 3) matrix, got {np.shape(R)}")
+        if not frame.flags.c_contiguous:
+            frame = np.ascontiguousarray(frame)  # one frame, never the whole stack
+        return frame
+
+    # --- geometry --------------------------------------------------------------------------
+    def footprint(self, R: np.ndarray) -> list[Box]:
+        """Boxes of panorama pixels that may see the frame with rotation ``R`` (a superset of
+        the footprint; at most two boxes, split at the lon = +-pi seam)."""
+        P = self.projection
+        R = np.asarray(R, dtype=np.float64)
+        b = self._border @ R.T  # world border rays (closed loop)
+        x, y, z = b[:, 0], b[:, 1], b[:, 2]
+        lat = np.arctan2(z, np.hypot(x, y))
+        lat_min, lat_max = float(lat.min()), float(lat.max())
+        step = self._border_step
+        bulge = step * step / 8.0 + _MARGIN_PX * 2.0 * math.pi / P.width
+        # a pole inside the view (or too close to the border samples to unwrap longitude);
+        # R^T (0, 0, +-1) = +-R[2]
+        u, v, front = self.camera.project(np.stack([R[2], -R[2]]))
+        inside = front & (u >= -1.0) & (u <= self.camera.width) & (v >= -1.0) & \
+            (v <= self.camera.height)
+        near_lat = math.pi / 2 - 3.0 * step
+        if inside[0] or lat_max > near_lat:
+            lat_lo, lat_hi, pole = lat_min - bulge, math.pi / 2, True
+        elif inside[1] or lat_min < -near_lat:
+            lat_lo, lat_hi, pole = -math.pi / 2, lat_max + bulge, True
+        else:
+            lat_lo, lat_hi, pole = lat_min - bulge, lat_max + bulge, False
+        lat_lo = max(lat_lo, -P.max_lat)
+        lat_hi = min(lat_hi, P.max_lat)
+        if lat_lo >= lat_hi:
+            return []
+        r0 = max(0, math.floor(float(P.lat_to_row(lat_hi))) - 1)
+        r1 = min(P.height, math.ceil(float(P.lat_to_row(lat_lo))) + 1)
+        if r1 <= r0:
+            return []
+        if pole:
+            return [Box(r0, r1, 0, P.width)]
+        lon = np.arctan2(y, x)
+        d = np.diff(lon)
+        d -= TWO_PI * np.round(d / TWO_PI)
+        cum = np.cumsum(d)  # unwrapped longitude relative to lon[0]
+        lon_lo = float(lon[0]) + min(0.0, float(cum.min()))
+        lon_hi = float(lon[0]) + max(0.0, float(cum.max()))
+        cos_max = max(math.cos(max(abs(lat_lo), abs(lat_hi))), 1e-3)
+        lon_margin = bulge / cos_max
+        c0 = math.floor(float(P.lon_to_col(lon_hi + lon_margin))) - 1
+        c1 = math.ceil(float(P.lon_to_col(lon_lo - lon_margin))) + 1
+        if c1 - c0 >= P.width:
+            return [Box(r0, r1, 0, P.width)]
+        c0m = c0 % P.width
+        c1m = c0m + (c1 - c0)
+        if c1m <= P.width:
+            return [Box(r0, r1, c0m, c1m)]
+        return [Box(r0, r1, c0m, P.width), Box(r0, r1, 0, c1m - P.width)]
+
+    def maps(self, Rt: np.ndarray, bx: Box) -> np.ndarray:
+        """``cv2.remap`` map ``(r1-r0, c1-c0, 2)`` float32 of frame (column, row) for a box.
+
+        ``Rt`` is ``R^T`` (world -> body). The camera projection is evaluated exactly on a
+        coarse grid (every ``_MAP_STEP`` panorama pixels, extended one step beyond the box)
+        and upsampled bilinearly; the map is smooth, so this is accurate to ~0.01 frame pixels
+        (tested) at a fraction of the cost. Directions more than 80 degrees off the optical
+        axis get a sentinel far outside the frame, so they (and cells mixing them with valid
+        samples) are never sampled.
+        """
+        S = _MAP_STEP
+        P = self.projection
+        hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
+        jr, jc = (hh + 2 * S) // S + 1, (ww + 2 * S) // S + 1
+        lat = P.row_to_lat(bx.r0 - S + S / 2.0 + S * np.arange(jr))
+        lon = P.col_to_lon(bx.c0 - S + S / 2.0 + S * np.arange(jc))
+        cl, sl = np.cos(lat)[:, None], np.sin(lat)[:, None]
+        co, si = np.cos(lon), np.sin(lon)
+        # body-frame direction components: R^T (cos lat cos lon, cos lat sin lon, sin lat)
+        x = cl * (Rt[0, 0] * co + Rt[0, 1] * si) + sl * Rt[0, 2]
+        y = cl * (Rt[1, 0] * co + Rt[1, 1] * si) + sl * Rt[1, 2]
+        z = cl * (Rt[2, 0] * co + Rt[2, 1] * si) + sl * Rt[2, 2]
+        bad = x < _COS_MAX_OFF_AXIS
+        any_bad = bool(bad.any())
+        cam = self.camera
+        uv = np.empty((jr, jc, 2), dtype=np.float32)
+        if any_bad:
+            x = np.where(bad, 1.0, x)
+        if isinstance(cam, PinholeCamera):
+            inv = 1.0 / x
+            uv[..., 0] = cam.cx - cam.fx * (y * inv)
+            uv[..., 1] = cam.cy - cam.fy * (z * inv)
+        else:
+            u, v, _ = cam.project(np.stack([x, y, z], axis=-1))
+            uv[..., 0] = u
+            uv[..., 1] = v
+        if any_bad:
+            uv[bad] = _SENTINEL
+        buf = self._buffer("map", (jr * S, jc * S, 2))
+        cv2.resize(uv, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
+        return buf[S:S + hh, S:S + ww]
+
+    def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A reusable contiguous float32 work array of ``shape`` (grown on demand): fresh
+        large allocations per frame would cost page faults comparable to the work itself."""
+        n = int(np.prod(shape))
+        flat = self._buffers.get(name)
+        if flat is None or flat.size < n:
+            flat = np.empty(max(n, 1 << 16), dtype=np.float32)
+            self._buffers[name] = flat
+        return flat[:n].reshape(shape)
+
+    def exact_maps(self, Rt: np.ndarray, bx: Box) -> tuple[np.ndarray, np.ndarray]:
+        """Exact per-pixel maps (reference for :meth:`maps`; NaN behind the camera)."""
+        P = self.projection
+        rows, cols = np.mgrid[bx.r0:bx.r1, bx.c0:bx.c1] + 0.5
+        d = P.from_pixel(cols, rows) @ Rt.T
+        u, v, _ = self.camera.project(d)
+        return u.astype(np.float32), v.astype(np.float32)
+
+    # --- output ----------------------------------------------------------------------------
+    def image(self) -> np.ndarray:
+        """The panorama so far, ``(H, W, 4)`` uint8 RGBA, alpha 255 where covered, else 0."""
+        if self.blend == "last":
+            return self._rgba.copy()
+        return _resolve_mean(self._acc)
+
+    def preview(self, max_width: int = 960) -> np.ndarray:
+        """Downscaled panorama ``(h, w, 4)`` uint8 RGBA (area averaging), ``w <= max_width``.
+
+        Cheap enough for a live view (a few ms at 1920x960): the mean blend is resolved on
+        downscaled accumulators.
+        """
+        if max_width >= self.width:
+            return self.image()
+        w = max(1, int(max_width))
+        h = max(1, round(self.height * w / self.width))
+        if self.blend == "last":
+            return cv2.resize(self._rgba, (w, h), interpolation=cv2.INTER_AREA)
+        acc = cv2.resize(self._acc, (w, h), interpolation=cv2.INTER_AREA)
+        return _resolve_mean(acc)
+
+
+def _resolve_mean(acc: np.ndarray) -> np.ndarray:
+    wsum = acc[..., 3]
+    out = np.empty(acc.shape, dtype=np.uint8)
+    covered = wsum > 0
+    inv = np.float32(255.0) / np.where(covered, wsum, np.float32(1.0))
+    rgb = acc[..., :3] * inv[..., None] + np.float32(0.5)
+    np.clip(rgb, 0, 255, out=rgb)
+    out[..., :3] = rgb
+    out[..., 3] = covered * np.uint8(255)
+    return out
