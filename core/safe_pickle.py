@@ -205,7 +205,7 @@ def _as_data_bytes(data: Any) -> bytes | bytearray:
         return data
     if isinstance(data, str):  # Python 2 pickle loaded with encoding='latin1'
         try:
-            return data.encode("latin1")
+            return bytearray(data, "latin1")  # mutable: the array needs no further copy
         except UnicodeEncodeError as err:
             raise _Refused("array data is not latin-1 bytes") from err
     if isinstance(data, list):
@@ -488,16 +488,17 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
     """
     p = os.fspath(path)
     limit = max_file_bytes() if max_bytes is None else max_bytes
-    fd, _size = _open_regular(p, limit)
+    fd, size = _open_regular(p, limit)
     with os.fdopen(fd, "rb") as fh:
         try:
             # Read the (size-checked) file first: length fields inside a hostile stream can
-            # then never make the unpickler allocate more than the file holds.
-            data = fh.read(limit + 1)
+            # then never make the unpickler read more than the file holds.
+            data = fh.read(size)
+            grew = fh.read(1)
         except OSError as err:
             raise DataError(p, f"cannot read: {err.strerror or err}") from None
-    if len(data) > limit:
-        raise SizeLimitError(p, f"file grew above the limit of {limit} bytes while reading")
+    if grew:
+        raise DataError(p, "file changed while it was being read")
     with io.BytesIO(data) as stream:
         del data
         try:
