@@ -228,6 +228,23 @@ def test_crafted_streams_are_refused(
     assert not marker.exists()
 
 
+def test_extension_codes_go_through_the_allowlist(tmp_path: Path) -> None:
+    """EXT opcodes (copyreg extension registry) are resolved by find_class too."""
+    import copyreg
+
+    code = 0x7FF1
+    copyreg.add_extension(os.system.__module__, "system", code)
+    try:
+        data = pickle.dumps(os.system, protocol=2)
+        assert b"system" not in data  # really an EXT opcode
+        path = _write(tmp_path / "ext.p", data)
+        with pytest.raises(DataError) as err:
+            load_pickle(path)
+    finally:
+        copyreg.remove_extension(os.system.__module__, "system", code)
+    assert "refused global" in _one_line_naming(err, path)
+
+
 def test_allowed_global_is_not_modified_by_a_refused_file(tmp_path: Path) -> None:
     attack = _write(tmp_path / "a.p", b"c_codecs\nencode\n(N}S'_fn'\nNstb.")
     with pytest.raises(DataError):
