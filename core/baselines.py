@@ -24,7 +24,9 @@ Notes on conventions (each is checked by ``tests/test_baselines.py`` on a known 
 * imufusion 1.3.3's ``AhrsSettings(...)`` constructor ignores ``convention``: the adapter sets
   the properties one by one.
 * VQF needs one fixed sample time; recordings with jittering steps (the course rig) use the
-  median step. The ahrs filters and Fusion get the true per-sample step.
+  median step ``Ts`` with the gyro rescaled by ``tau_t / Ts`` so the integrated angle of each
+  step is the true one (without this, offline VQF loses about 1 degree of roll on the course
+  sets). The ahrs filters and Fusion get the true per-sample step.
 * ahrs filters use ``gyr[t]`` to go from sample ``t-1`` to ``t``; the adapters feed the loop
   themselves with the project's motion model (``w_t`` from ``t`` to ``t+1``) and start from the
   same initial orientation as the project's estimators (tilt from the static start), except
@@ -111,18 +113,29 @@ def _c(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 
 
+def _vqf_gyro(samples: ImuSamples, ts_fixed: float) -> np.ndarray:
+    """Gyro rescaled so that VQF's fixed-step integration ``w Ts`` equals the true step's
+    ``w_t tau_t`` (the sample ``t`` drives ``t -> t+1`` in the project's motion model; VQF
+    applies sample ``t`` on its way into ``t``, so the rates are shifted by one)."""
+    tau = _steps(samples)
+    w = np.asarray(samples.gyro, dtype=np.float64) * (tau / ts_fixed)[:, None]
+    return _c(np.concatenate([w[:1] * 0.0, w[:-1]]))
+
+
 def vqf_offline(samples: ImuSamples, q0: np.ndarray | None = None) -> np.ndarray:
     """Offline VQF (forward-backward, bias estimation, rest detection), 6-D, default params."""
     vqf = _import("vqf", "vqf_offline")
-    out = vqf.offlineVQF(_c(samples.gyro), _c(samples.acc * G0), None, _median_dt(samples))
+    ts_fixed = _median_dt(samples)
+    out = vqf.offlineVQF(_vqf_gyro(samples, ts_fixed), _c(samples.acc * G0), None, ts_fixed)
     return quat.normalize(np.asarray(out["quat6D"], dtype=np.float64))
 
 
 def vqf_online(samples: ImuSamples, q0: np.ndarray | None = None) -> np.ndarray:
     """Online (causal) VQF, 6-D, default params."""
     vqf = _import("vqf", "vqf")
-    f = vqf.VQF(_median_dt(samples))
-    out = f.updateBatch(_c(samples.gyro), _c(samples.acc * G0))
+    ts_fixed = _median_dt(samples)
+    f = vqf.VQF(ts_fixed)
+    out = f.updateBatch(_vqf_gyro(samples, ts_fixed), _c(samples.acc * G0))
     return quat.normalize(np.asarray(out["quat6D"], dtype=np.float64))
 
 

@@ -257,3 +257,43 @@ register(EstimatorSpec(
 register(EstimatorSpec(
     "pgd", "projected gradient descent on the seed's cost (motion + gravity, equal weights)",
     _run_pgd, iterative=True))
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 5: the second-order smoother (the project's best estimator) and the comparators.
+
+
+def _run_smoother(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
+                  ) -> EstimateResult:
+    from core.smoother import run_estimator
+
+    return run_estimator(samples, q0, options)  # type: ignore[return-value]
+
+
+def _baseline_run(name: str) -> RunFn:
+    def run(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions) -> EstimateResult:
+        from core.baselines import run_baseline
+
+        t = time.perf_counter()
+        quat = np.asarray(run_baseline(name, samples, q0), dtype=np.float64)
+        return EstimateResult(method=name, ts=np.asarray(samples.ts), quat=quat,
+                              optimize_seconds=time.perf_counter() - t)
+
+    return run
+
+
+register(EstimatorSpec(
+    "smoother", "Gauss-Newton smoother: gyro motion + velocity states (gravity), gyro bias, "
+    "Huber; banded O(T) solve (core.smoother)", _run_smoother, iterative=True))
+
+#: comparators (optional extra imu-panorama[baselines]); descriptions in core.baselines
+BASELINE_METHODS: tuple[tuple[str, str], ...] = (
+    ("vqf_offline", "offline VQF 6-D (vqf, default params) [baselines]"),
+    ("vqf", "online VQF 6-D (vqf, default params) [baselines]"),
+    ("madgwick", "Madgwick 6-D (ahrs, beta 0.033) [baselines]"),
+    ("mahony", "Mahony 6-D (ahrs, k_P 1, k_I 0.3) [baselines]"),
+    ("ekf", "quaternion EKF 6-D (ahrs, frame NED) [baselines]"),
+    ("fusion", "x-io Fusion 6-D (imufusion, gain 0.5) [baselines]"),
+)
+for _name, _description in BASELINE_METHODS:
+    register(EstimatorSpec(_name, _description, _baseline_run(_name)))

@@ -3,13 +3,12 @@
 The smoother solves a batch least-squares problem over the whole recording, like the seed's
 PGD cost, but with a better model and a solver that converges in a handful of steps:
 
-State per sample ``t`` (``T`` samples), a block of ``n = 12`` tangent-space unknowns:
+State per sample ``t`` (``T`` samples), a block of ``n = 9`` tangent-space unknowns:
 
 * ``q_t``: orientation, unit quaternion ``(w, x, y, z)`` body -> world; perturbed on the right,
   ``q_t <- q_t o exp([0, delta_t / 2])`` (``delta_t`` in radians, body frame).
 * ``v_t``: world-frame velocity in m/s (world z up).
 * ``bg_t``: gyroscope bias in rad/s (body frame); a slow random walk (nearly constant).
-* ``ba_t``: accelerometer bias in g (body frame); a slow random walk (nearly constant).
 
 Residuals (each whitened by its standard deviation, so the weights are *noise densities* and
 one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
@@ -21,28 +20,29 @@ one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
   down-weighted by ``saturated_weight`` on steps where a gyro channel is clipped.
 * velocity (accelerometer; gravity information that survives linear accelerations)::
 
-      r_v = v_{t+1} - v_t - tau_t g0 (R_t (a_t - ba_t) - e3),  std = acc_noise * sqrt(tau_t)
+      r_v = v_{t+1} - v_t - tau_t g0 (R_t a_t - e3),        std = acc_noise * sqrt(tau_t)
 
   with a Huber loss (threshold ``huber_k`` standard deviations) so tapping / vibration / shocks
   do not pull the tilt.
 * velocity prior ``r_p = v_t`` with std ``velocity_std * sqrt(velocity_time / tau_t)``: keeps the
   velocity bounded (the mean linear acceleration over a window is the velocity change over its
   length, close to zero), so over long windows the world-frame mean of ``R_t a_t`` is ``e3``.
-* bias random walks ``bg_{t+1} - bg_t`` (std ``gyro_bias_walk * sqrt(tau_t)``) and
-  ``ba_{t+1} - ba_t`` (std ``acc_bias_walk * sqrt(tau_t)``); priors on ``bg_0`` / ``ba_0``.
+* gyro bias random walk ``bg_{t+1} - bg_t`` (std ``gyro_bias_walk * sqrt(tau_t)``) and a
+  prior on ``bg_0``. (An accelerometer-bias state was tried and dropped: on the shared sets
+  it traded tilt for bias and made roll/pitch worse.)
 * gauge: the heading (rotation about world z) is unobservable without a magnetometer; a
   prior on the yaw component of ``delta_0`` keeps the initial heading of the initialisation.
 
 Every residual links at most two neighbouring samples, so the Gauss-Newton normal equations
-are block tridiagonal: they are stored in LAPACK lower banded form (``12 T`` rows, bandwidth
-``2 n - 1 = 23``) and solved by a banded Cholesky factorisation
+are block tridiagonal: they are stored in LAPACK lower banded form (``9 T`` rows, bandwidth
+``2 n - 1 = 17``) and solved by a banded Cholesky factorisation
 (:func:`scipy.linalg.cholesky_banded` / :func:`scipy.linalg.cho_solve_banded`), O(T) time and
-memory per iteration. The constant biases are slow random walks instead of single global
+memory per iteration. The near-constant bias is a slow random walk instead of single global
 variables, which keeps the matrix banded (no arrowhead / Schur complement needed).
 
 Initialisation: plain gyro integration from ``q_0`` (the caller's, usually
 :func:`core.initial.initial_orientation`: tilt from the accelerometer over the static start),
-zero velocity and zero biases (the calibration already removed the static-start gyro mean).
+zero velocity and zero bias (the calibration already removed the static-start gyro mean).
 
 Units: seconds, rad/s, accelerations in g (``+1 g`` on the up axis at rest), velocities in m/s.
 """
@@ -62,9 +62,9 @@ from core.errors import DataError, EstimationError
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
 G0 = 9.80665
 
-#: Tangent-space unknowns per sample: orientation (3), velocity (3), gyro bias (3), acc bias (3).
-BLOCK = 12
-_TH, _V, _BG, _BA = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+#: Tangent-space unknowns per sample: orientation (3), velocity (3), gyro bias (3).
+BLOCK = 9
+_TH, _V, _BG = slice(0, 3), slice(3, 6), slice(6, 9)
 _E3 = np.array([0.0, 0.0, 1.0])
 
 
@@ -72,13 +72,15 @@ _E3 = np.array([0.0, 0.0, 1.0])
 class SmootherParams:
     """Noise model and solver settings of :class:`Smoother` (one default for all data sets).
 
-    The defaults were chosen once, on the shared ECE276A sets 1-6 (100 Hz) and the 11 shared
-    BROAD trials (286 Hz) together, by a coarse grid over ``acc_noise``, ``velocity_std`` and
-    ``gyro_noise`` (see ``docs/benchmarks.md``); they are never changed per set.
+    The defaults were chosen once, on the shared ECE276A sets 1-6 (100 Hz) and a subset of the
+    shared BROAD trials (286 Hz) together, by a coarse one-at-a-time grid over ``gyro_noise``,
+    ``acc_noise``, ``velocity_std`` and the bias priors (see ``docs/benchmarks.md``); they are
+    never changed per set.
 
     Attributes:
-        gyro_noise: gyroscope noise density, rad/s/sqrt(Hz) (angle random walk); also absorbs
-            gyro scale / axis errors. Default 0.003.
+        gyro_noise: gyroscope noise density, rad/s/sqrt(Hz) (angle random walk); it also absorbs
+            the gyro scale / axis errors and the sampling jitter of a real rig, so it is larger
+            than a datasheet value. Default 0.03.
         acc_noise: accelerometer noise density driving the velocity states, m/s^2/sqrt(Hz)
             (velocity random walk); also absorbs calibration errors. Default 0.3.
         velocity_std: prior standard deviation of the world-frame velocity, m/s. Default 0.5.
@@ -86,41 +88,33 @@ class SmootherParams:
             weight ``tau_t / velocity_time``, so its total strength per second is rate
             independent. Default 1.0.
         gyro_bias_walk: gyro bias random walk, rad/s/sqrt(s). Default 1e-4.
-        gyro_bias_std: prior std of the initial gyro bias (after calibration), rad/s.
-            Default 0.02.
-        acc_bias_walk: accelerometer bias random walk, g/sqrt(s). Default 1e-5.
-        acc_bias_std: prior std of the accelerometer bias, g (about 1 ADC count of the course
-            rig is 0.011 g). Default 0.01. Set ``estimate_acc_bias=False`` to drop it.
-        estimate_acc_bias: estimate the accelerometer bias states (else fixed at 0).
-            Default True.
+        gyro_bias_std: prior std of the initial gyro bias (after calibration removed the
+            static-start mean), rad/s. Default 0.003.
         huber_k: Huber threshold of the velocity residual, in standard deviations. Default 3.
-        saturated_weight: factor on the motion-residual weight (information) of steps where a
-            gyro channel is saturated (the measured rate is wrong there). Default 1e-4.
+        saturated_weight: factor on the motion-residual information of steps where a gyro
+            channel is saturated or stuck (the measured rate is wrong there). Default 1e-4.
         yaw_prior_std: std of the heading gauge prior on the first sample, rad. Default 1e-3.
-        max_iterations: Gauss-Newton iterations at most. Default 12.
-        tol: stop when the relative cost decrease is below this. Default 1e-7.
+        max_iterations: Gauss-Newton iterations at most. Default 10.
+        tol: stop when the relative cost decrease of an iteration is below this. Default 1e-6.
     """
 
-    gyro_noise: float = 0.003
+    gyro_noise: float = 0.03
     acc_noise: float = 0.3
     velocity_std: float = 0.5
     velocity_time: float = 1.0
     gyro_bias_walk: float = 1e-4
-    gyro_bias_std: float = 0.02
-    acc_bias_walk: float = 1e-5
-    acc_bias_std: float = 0.01
-    estimate_acc_bias: bool = True
+    gyro_bias_std: float = 0.003
     huber_k: float = 3.0
     saturated_weight: float = 1e-4
     yaw_prior_std: float = 1e-3
-    max_iterations: int = 12
-    tol: float = 1e-7
+    max_iterations: int = 10
+    tol: float = 1e-6
 
     def validate(self) -> None:
         """Raise :class:`DataError` on a non-positive noise value or iteration count."""
         for name in ("gyro_noise", "acc_noise", "velocity_std", "velocity_time",
-                     "gyro_bias_walk", "gyro_bias_std", "acc_bias_walk", "acc_bias_std",
-                     "huber_k", "saturated_weight", "yaw_prior_std"):
+                     "gyro_bias_walk", "gyro_bias_std", "huber_k", "saturated_weight",
+                     "yaw_prior_std"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise DataError("smoother parameters", f"{name} must be > 0, got {value}")
@@ -136,13 +130,11 @@ class SmootherState:
         quat: (T, 4) unit quaternions (w, x, y, z), body -> world.
         velocity: (T, 3) world-frame velocity, m/s.
         gyro_bias: (T, 3) gyro bias, rad/s, body frame.
-        acc_bias: (T, 3) accelerometer bias, g, body frame.
     """
 
     quat: np.ndarray
     velocity: np.ndarray
     gyro_bias: np.ndarray
-    acc_bias: np.ndarray
 
 
 @dataclass
@@ -151,8 +143,8 @@ class SmootherResult:
 
     Attributes:
         state: final :class:`SmootherState`.
-        cost_history: cost (0.5 * robust sum of squared whitened residuals) before each
-            iteration and after the last.
+        cost_history: cost (robust sum of squared whitened residuals / 2) before the first
+            iteration and after each one.
         iterations: Gauss-Newton iterations done.
         seconds: wall time of the iterations.
     """
@@ -186,8 +178,9 @@ def _jr(phi: np.ndarray) -> np.ndarray:
     th2 = np.sum(phi * phi, -1)
     small = th2 < 1e-8
     th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 0.5 - th2 / 24.0, (1 - np.cos(th)) / np.where(small, 1.0, th2))
-    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - np.sin(th)) / (th2 * th))
+    th2s = np.where(small, 1.0, th2)
+    a = np.where(small, 0.5 - th2 / 24.0, (1 - np.cos(th)) / th2s)
+    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - np.sin(th)) / (th2s * th))
     K = _hat(phi)
     return np.eye(3) - a[..., None, None] * K + b[..., None, None] * (K @ K)
 
@@ -218,7 +211,6 @@ class _Problem:
     w_vel: np.ndarray  # (T-1,) information of the velocity residual, (m/s)^-2
     w_vprior: np.ndarray  # (T,) information of the velocity prior, (m/s)^-2
     w_bg_walk: np.ndarray  # (T-1,)
-    w_ba_walk: np.ndarray  # (T-1,)
     yaw_axis0: np.ndarray  # (3,) world z in the body frame of the initial sample
 
 
@@ -244,7 +236,6 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _P
         w_vel=1.0 / (p.acc_noise**2 * tau_r),
         w_vprior=w_vprior,
         w_bg_walk=1.0 / (p.gyro_bias_walk**2 * tau_r),
-        w_ba_walk=1.0 / (p.acc_bias_walk**2 * tau_r),
         yaw_axis0=quat.rotate(quat.conjugate(q0), _E3),
     )
 
@@ -255,14 +246,13 @@ def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
     phi = pb.tau[:, None] * (pb.gyro - st.gyro_bias[:-1])
     rel = quat.multiply(quat.conjugate(q[:-1]), q[1:])
     r_m = quat.to_rotvec(quat.multiply(quat.conjugate(quat.from_rotvec(phi)), rel))
-    a_world = quat.rotate(q[:-1], pb.acc - st.acc_bias[:-1])
+    a_world = quat.rotate(q[:-1], pb.acc)
     r_v = st.velocity[1:] - st.velocity[:-1] - pb.tau[:, None] * G0 * (a_world - _E3)
     return {
         "motion": r_m,
         "phi": phi,
         "vel": r_v,
         "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
-        "ba_walk": st.acc_bias[1:] - st.acc_bias[:-1],
     }
 
 
@@ -284,15 +274,12 @@ def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float
     c += 0.5 * np.sum(pb.w_vprior * np.sum(st.velocity**2, -1))
     c += 0.5 * np.sum(pb.w_bg_walk * np.sum(r["bg_walk"] ** 2, -1))
     c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
-    if p.estimate_acc_bias:
-        c += 0.5 * np.sum(pb.w_ba_walk * np.sum(r["ba_walk"] ** 2, -1))
-        c += 0.5 * np.sum(st.acc_bias[0] ** 2) / p.acc_bias_std**2
     return float(c)
 
 
 def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
     """Block-tridiagonal Gauss-Newton system: diagonal blocks D (T, n, n), sub-diagonal blocks
-    O (T-1, n, n) (row block t+1, column block t) and gradient g (T, n)."""
+    O (T-1, n, n) (row block t+1, column block t) and gradient g (T, n) = J^T W r."""
     T = st.quat.shape[0]
     n = BLOCK
     D = np.zeros((T, n, n))
@@ -300,68 +287,64 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
     g = np.zeros((T, n))
     res = _residuals(pb, st)
 
-    def pair(A: np.ndarray, B: np.ndarray, r: np.ndarray, w: np.ndarray) -> None:
-        # residual r (T-1, m) with Jacobians A wrt block t, B wrt block t+1, information w.
-        wA = w[:, None, None] * A
-        wB = w[:, None, None] * B
-        D[:-1] += np.einsum("kmi,kmj->kij", wA, A)
-        D[1:] += np.einsum("kmi,kmj->kij", wB, B)
-        O[:] += np.einsum("kmi,kmj->kij", wB, A)
-        g[:-1] += np.einsum("kmi,km->ki", wA, r)
-        g[1:] += np.einsum("kmi,km->ki", wB, r)
+    def pair(terms: list[tuple[int, slice, np.ndarray | float]], r: np.ndarray,
+             w: np.ndarray) -> None:
+        """Add a residual r (T-1, 3) of steps t -> t+1 with information w (T-1,); ``terms``
+        are its non-zero Jacobian sub-blocks (side 0 = sample t, 1 = sample t+1; column
+        slice; (T-1, 3, 3) array or a scalar c meaning c I)."""
+        wc = w[:, None, None]
+        for side1, s1, J1 in terms:
+            g_blk = g[:-1] if side1 == 0 else g[1:]
+            if np.isscalar(J1):
+                g_blk[:, s1] += (J1 * w)[:, None] * r
+            else:
+                g_blk[:, s1] += np.einsum("kmi,km->ki", J1, w[:, None] * r)
+            for side2, s2, J2 in terms:
+                if side1 < side2:
+                    continue  # upper triangle: the transpose of a stored block
+                if side1 == side2:
+                    target = D[:-1] if side1 == 0 else D[1:]
+                else:
+                    target = O
+                if np.isscalar(J1) and np.isscalar(J2):
+                    idx1 = np.arange(s1.start, s1.stop)
+                    idx2 = np.arange(s2.start, s2.stop)
+                    target[:, idx1, idx2] += (J1 * J2) * w[:, None]
+                elif np.isscalar(J1):
+                    target[:, s1, s2] += (J1 * wc) * J2
+                elif np.isscalar(J2):
+                    target[:, s1, s2] += (J2 * wc) * np.swapaxes(J1, 1, 2)
+                else:
+                    target[:, s1, s2] += np.swapaxes(J1, 1, 2) @ (wc * J2)
 
-    # motion residual
+    # motion residual r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg))
     r_m = res["motion"]
     Jinv = _jr_inv(r_m)
     Rr_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(r_m)), -1, -2)
     E_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(res["phi"])), -1, -2)
-    A = np.zeros((T - 1, 3, n))
-    B = np.zeros((T - 1, 3, n))
     JR = Jinv @ Rr_T
-    A[:, :, _TH] = -JR @ E_T
-    A[:, :, _BG] = JR @ _jr(res["phi"]) * pb.tau[:, None, None]
-    B[:, :, _TH] = Jinv
-    pair(A, B, r_m, pb.w_motion)
+    pair([(0, _TH, -(JR @ E_T)),
+          (0, _BG, (JR @ _jr(res["phi"])) * pb.tau[:, None, None]),
+          (1, _TH, Jinv)], r_m, pb.w_motion)
 
-    # velocity residual (Huber via IRLS)
+    # velocity residual r = v_{t+1} - v_t - tau g0 (R_t a_t - e3)  (Huber via IRLS)
     r_v = res["vel"]
     w_v = pb.w_vel * _huber_weights(pb.w_vel * np.sum(r_v**2, -1), p.huber_k)
     R = quat.to_matrix(st.quat[:-1])
-    a_c = pb.acc - st.acc_bias[:-1]
-    A = np.zeros((T - 1, 3, n))
-    B = np.zeros((T - 1, 3, n))
-    s = (pb.tau * G0)[:, None, None]
-    A[:, :, _TH] = s * (R @ _hat(a_c))
-    A[:, :, _V] = -np.eye(3)
-    if p.estimate_acc_bias:
-        A[:, :, _BA] = s * R
-    B[:, :, _V] = np.eye(3)
-    pair(A, B, r_v, w_v)
+    pair([(0, _TH, (pb.tau * G0)[:, None, None] * (R @ _hat(pb.acc))),
+          (0, _V, -1.0),
+          (1, _V, 1.0)], r_v, w_v)
 
-    # bias random walks
-    for sl, key, w, on in ((_BG, "bg_walk", pb.w_bg_walk, True),
-                           (_BA, "ba_walk", pb.w_ba_walk, p.estimate_acc_bias)):
-        if not on:
-            continue
-        A = np.zeros((T - 1, 3, n))
-        B = np.zeros((T - 1, 3, n))
-        A[:, :, sl] = -np.eye(3)
-        B[:, :, sl] = np.eye(3)
-        pair(A, B, res[key], w)
+    # gyro bias random walk
+    pair([(0, _BG, -1.0), (1, _BG, 1.0)], res["bg_walk"], pb.w_bg_walk)
 
-    # unary priors: velocity, initial biases, heading gauge
+    # unary priors: velocity, initial gyro bias, heading gauge
     idx = np.arange(3, 6)
     D[:, idx, idx] += pb.w_vprior[:, None]
     g[:, _V] += pb.w_vprior[:, None] * st.velocity
     idx = np.arange(6, 9)
     D[0, idx, idx] += 1.0 / p.gyro_bias_std**2
     g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
-    idx = np.arange(9, 12)
-    if p.estimate_acc_bias:
-        D[0, idx, idx] += 1.0 / p.acc_bias_std**2
-        g[0, _BA] += st.acc_bias[0] / p.acc_bias_std**2
-    else:
-        D[:, idx, idx] += 1.0  # acc-bias unknowns unused: keep the matrix regular
     u = pb.yaw_axis0
     D[0, _TH, _TH] += np.outer(u, u) / p.yaw_prior_std**2
     return D, O, g
@@ -370,18 +353,19 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
 def to_banded(D: np.ndarray, O: np.ndarray) -> np.ndarray:
     """LAPACK lower banded storage ``ab[d, j] = H[j + d, j]`` of the symmetric block-tridiagonal
     matrix with diagonal blocks ``D`` (T, n, n) and sub-diagonal blocks ``O`` (T-1, n, n)
-    (``O[t]`` = rows of block t+1, columns of block t). Shape ``(2 n, T n)``."""
+    (``O[t]`` = rows of block t+1, columns of block t). Shape ``(2 n, T n)``: memory and time
+    O(T n^2)."""
     T, n, _ = D.shape
-    ab = np.zeros((2 * n, T * n))
-    view = ab.reshape(2 * n, T, n)  # view[d, t, c] = H[t n + c + d, t n + c]
-    for c in range(n):
-        for d in range(2 * n):
-            r = c + d
-            if r < n:
-                view[d, :, c] = D[:, r, c]
-            elif r < 2 * n and T > 1:
-                view[d, :-1, c] = O[:, r - n, c]
-    return ab
+    # column c of block t holds rows c..2n-1 of the stacked [D_t; O_t] (2n, n) panel;
+    # ab[d, t n + c] = panel[t, c + d, c] is the (-d)-th diagonal of the panel
+    panel = np.zeros((T, 2 * n, n))
+    panel[:, :n] = D
+    panel[:-1, n:] = O
+    ab = np.zeros((2 * n, T, n))
+    for d in range(2 * n):
+        diag = np.diagonal(panel, offset=-d, axis1=1, axis2=2)  # (T, min(n, 2n - d))
+        ab[d, :, : diag.shape[1]] = diag
+    return ab.reshape(2 * n, T * n)
 
 
 def solve_block_tridiagonal(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
@@ -400,19 +384,21 @@ def _retract(st: SmootherState, dx: np.ndarray, step: float) -> SmootherState:
         quat=quat.normalize(quat.multiply(st.quat, dq)),
         velocity=st.velocity + step * dx[:, _V],
         gyro_bias=st.gyro_bias + step * dx[:, _BG],
-        acc_bias=st.acc_bias + step * dx[:, _BA],
     )
 
 
 def integrate_gyro(samples: ImuSamples, q0: np.ndarray) -> np.ndarray:
-    """Plain integration ``q_{t+1} = q_t o exp([0, tau_t w_t / 2])`` from ``q0`` (T, 4)."""
+    """Plain integration ``q_{t+1} = q_t o exp([0, tau_t w_t / 2])`` from ``q0``, (T, 4).
+
+    The ordered product of the step rotations is a prefix scan (Hillis-Steele, log2(T) rounds
+    of vectorised quaternion products, renormalised), fast for long recordings."""
     dq = quat.from_rotvec(np.diff(samples.ts)[:, None] * samples.gyro[:-1])
-    out = np.empty((len(samples), 4))
-    out[0] = quat.normalize(np.asarray(q0, dtype=np.float64))
-    # sequential product; chunked cumulative product keeps it fast and accurate
-    for t in range(dq.shape[0]):
-        out[t + 1] = quat.multiply(out[t], dq[t])
-    return quat.normalize(out)
+    pref = np.concatenate([quat.normalize(np.asarray(q0, dtype=np.float64))[None], dq])
+    k = 1
+    while k < pref.shape[0]:
+        pref[k:] = quat.normalize(quat.multiply(pref[:-k], pref[k:]))
+        k *= 2
+    return pref
 
 
 class Smoother:
@@ -440,8 +426,7 @@ class Smoother:
         self._pb = _build_problem(samples, q0, self.params)
         qi = integrate_gyro(samples, q0) if q_init is None else quat.normalize(q_init)
         z = np.zeros((T, 3))
-        self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy(),
-                                   acc_bias=z.copy())
+        self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self.cost_history: list[float] = [_cost(self._pb, self.state, self.params)]
         self.iterations = 0
         self.converged = False
@@ -499,3 +484,40 @@ def smooth(samples: ImuSamples, q0: np.ndarray, params: SmootherParams | None = 
     if overrides:
         params = replace(params, **overrides)
     return Smoother(samples, q0, params).run()
+
+
+def run_estimator(samples: ImuSamples, q0: np.ndarray, options) -> object:
+    """Registry adapter (:mod:`core.estimators`): ``options`` is an ``EstimateOptions``;
+    ``iters`` / ``tol`` map to ``max_iterations`` / ``tol`` and ``extra`` holds
+    :class:`SmootherParams` fields. Returns an ``EstimateResult``."""
+    import dataclasses
+
+    from core.estimators import EstimateResult
+
+    names = {f.name for f in dataclasses.fields(SmootherParams)}
+    changes: dict[str, object] = {}
+    if options.iters is not None:
+        changes["max_iterations"] = int(options.iters)
+    if options.tol is not None:
+        changes["tol"] = float(options.tol) if options.tol > 0 else 1e-300
+    for key, value in options.extra.items():
+        if key not in names:
+            raise DataError("options", f"unknown smoother option {key!r}; known: {sorted(names)}")
+        changes[key] = value
+    params = replace(SmootherParams(), **changes)
+    sm = Smoother(samples, q0, params)
+    total = params.max_iterations
+    t0 = time.perf_counter()
+    while sm.iterations < total and not sm.converged:
+        sm.step()
+        if options.progress is not None:
+            options.progress(sm.iterations, total, sm.cost_history[-1])
+    seconds = time.perf_counter() - t0
+    hist = np.asarray(sm.cost_history, dtype=np.float64)
+    return EstimateResult(
+        method="smoother", ts=np.asarray(samples.ts), quat=np.asarray(sm.trajectory),
+        iterations=sm.iterations, final_cost=float(hist[-1]), cost_history=hist,
+        optimize_seconds=seconds,
+        info={"params": dataclasses.asdict(params), "converged": bool(sm.converged),
+              "gyro_bias_mean_rad_s": [float(x) for x in sm.state.gyro_bias.mean(axis=0)]},
+    )
