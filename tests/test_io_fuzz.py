@@ -354,3 +354,34 @@ def test_fuzz_load_broad(work: Path, data: st.DataObject) -> None:
         assert s.gyro.shape == s.acc.shape == (len(s.ts), 3)
         assert np.isfinite(s.gyro).all() and np.isfinite(s.acc).all()
         assert trial.ref_quat.shape == (len(s.ts), 4) and trial.movement.dtype == bool
+
+
+_numeric_arrays = arrays().filter(lambda a: a.dtype.kind in "biufcSU")
+_round_trip_values = st.recursive(
+    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan=False),
+              st.text(max_size=5), st.binary(max_size=8), _numeric_arrays),
+    lambda children: st.one_of(st.lists(children, max_size=4),
+                               st.dictionaries(st.text(max_size=4), children, max_size=4),
+                               st.tuples(children, children)),
+    max_leaves=8,
+)
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, np.ndarray):
+        return (isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+                and np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"))
+    if isinstance(a, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(map(_same, a, b))
+    if isinstance(a, dict):
+        return type(b) is dict and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    return type(a) is type(b) and a == b
+
+
+@FUZZ
+@given(value=_round_trip_values, protocol=st.integers(0, pickle.HIGHEST_PROTOCOL))
+def test_allowed_values_round_trip(work: Path, value: Any, protocol: int) -> None:
+    """load_pickle(dump(v)) == v for every value built from the allowed types."""
+    path = work / "rt.p"
+    path.write_bytes(pickle.dumps(value, protocol=protocol))
+    assert _same(value, load_pickle(path))
