@@ -48,6 +48,10 @@ WORLD_IMAGES = (
 )
 DEFAULT_WORLD = "st_fagans_interior_1k.jpg"
 
+#: Held gyro output while over range, counts above zero-rate (wx, wy, wz), as in the shared
+#: sets (about 382.5, 383.5, 382 counts vs zero-rate 373.6, 375.4, 369.6).
+HOLD_OFFSET_COUNTS = (8.9, 8.1, 12.4)
+
 #: Unix time of the first IMU sample is ``START_UNIX + U(0, 1e6)`` s.
 START_UNIX = 1.3e9
 
@@ -295,6 +299,12 @@ class SyntheticRig:
         return self.motion.quat(np.asarray(ts, dtype=np.float64) - self.raw_imu.ts[0])
 
 
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]]).astype(np.int8)
+    d = np.diff(m)
+    return list(zip(np.flatnonzero(d == 1).tolist(), np.flatnonzero(d == -1).tolist(), strict=True))
+
+
 def _quantise(x: np.ndarray, negative: np.ndarray) -> np.ndarray:
     """Round to counts and clip to the 10-bit range (-1023..0 for sign-flipped channels)."""
     q = np.round(x)
@@ -314,6 +324,8 @@ def make_rig(
     saturation: bool = False,
     gyro_range_dps: float = 400.0,
     spin_peak_dps: float = 600.0,
+    saturation_mode: str = "hold",
+    hold_s: float = 0.3,
     with_camera: bool = True,
     camera_rate_hz: float = 17.0,
     camera_start_s: float = 3.0,
@@ -341,6 +353,10 @@ def make_rig(
         tilt_deg: scale of the roll / pitch excursions (about +-tilt_deg).
         saturation: add a fast yaw spin burst (``spin_peak_dps``) beyond the gyro range.
         gyro_range_dps: gyro amplifier range; counts beyond zero-rate +- this are clipped.
+        saturation_mode: what the gyro outputs while over range: ``"hold"`` (default, as in
+            the shared sets 1, 2, 4, 5: all three channels freeze near zero-rate +
+            ``HOLD_OFFSET_COUNTS`` for the over-range time plus ``hold_s``) or ``"clip"``
+            (each channel clipped at its range, a plateau at the rail).
         with_camera: render camera frames (needs :mod:`core.panorama.render`).
         camera_rate_hz: camera frame rate; frames start ``camera_start_s`` after the IMU.
         world_image: world panorama (see :func:`load_world_image`).
@@ -405,6 +421,23 @@ def make_rig(
     counts = _quantise(counts, bias_all < 0)
     counts[:, gch] = np.clip(counts[:, gch], np.floor(gb - lim), np.ceil(gb + lim))
     sat |= (counts[:, gch] <= 0) | (counts[:, gch] >= 1023) | (counts[:, gch] <= -1023)
+    if saturation_mode == "hold" and sat.any():
+        # like the shared sets: while over range (and hold_s after), all three gyro outputs
+        # freeze near a level a few counts above zero-rate, alternating between two counts
+        over = sat.any(axis=1)
+        held = over.copy()
+        for a, b in _runs(over):
+            held[a : int(np.searchsorted(t_rel, t_rel[b - 1] + hold_s, side="right"))] = True
+        level = gb + np.asarray(HOLD_OFFSET_COUNTS)
+        hrng = np.random.default_rng(seed + 104729)
+        counts[np.ix_(held, gch)] = np.floor(level) + (
+            hrng.random((int(held.sum()), 3)) < (level - np.floor(level))
+        )
+        sat = sat | held[:, None]
+    elif saturation_mode not in ("hold", "clip"):
+        raise DataError(
+            "synthetic", f"saturation_mode must be 'hold' or 'clip': {saturation_mode!r}"
+        )
     raw = RawImu(source=f"synthetic(seed={seed})/imu", ts=ts, counts=counts)
 
     # VICON: regular frames, starting slightly before / after the IMU

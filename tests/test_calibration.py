@@ -163,8 +163,9 @@ def test_calibrate_options():
 # ---------------------------------------------------------------------------- saturation
 
 
-def test_saturation_detected_where_injected():
-    rig = make_rig(8, with_camera=False, saturation=True)
+@pytest.mark.parametrize("mode", ["hold", "clip"])
+def test_saturation_detected_where_injected(mode):
+    rig = make_rig(8, with_camera=False, saturation=True, saturation_mode=mode)
     truth = rig.gyro_saturated.any(axis=1)
     assert truth.sum() > 5
     samples, rep = calibrate(rig.raw_imu, rig.calibration)

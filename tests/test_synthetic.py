@@ -117,8 +117,18 @@ def test_vicon_dropouts_and_timing(rig):
 
 def test_saturation_option():
     sat = make_rig(3, with_camera=False, saturation=True)
-    assert sat.gyro_saturated.any()
     assert np.abs(sat.truth_gyro).max() > math.radians(400)
+    held = sat.gyro_saturated.all(axis=1)
+    assert held.sum() >= 20  # "hold": all three outputs frozen, as in the shared sets
+    g = sat.calibration.gyro_counts(sat.raw_imu.counts)[held]
+    assert np.ptp(g, axis=0).max() <= 1
+    clip = make_rig(3, with_camera=False, saturation=True, saturation_mode="clip")
+    gc = clip.calibration.gyro_counts(clip.raw_imu.counts)
+    k = int(np.argmax(np.abs(clip.truth_gyro).max(axis=0)))
+    plateau = max(np.sum(gc[:, k] == gc[:, k].max()), np.sum(gc[:, k] == gc[:, k].min()))
+    assert plateau >= 8  # a plateau at the rail
+    with pytest.raises(DataError):
+        make_rig(3, with_camera=False, saturation=True, saturation_mode="bogus")
 
 
 def test_write_and_load_back(tmp_path, rig):
