@@ -901,7 +901,13 @@ def fit_calibration_detailed(
             raise DataError(raw.source, "expected (N, 6) counts")
         gc = counts[:, 3:6]
         n_static = detect_static_period(ts, gc)
-        bias = gc[:n_static].mean(axis=0) if n_static >= 2 else np.asarray(base.gyro_bias)
+        if n_static >= 2:
+            bias = gc[:n_static].mean(axis=0)
+        else:  # no static start: the base calibration's default, in raw channel order 3..5
+            bias = np.empty(3)
+            for k, ch in enumerate(base.gyro_channels):
+                bias[(ch - 3) % 3] = base.gyro_bias[k]
+            say(f"{raw.source}: no static start; gyro bias from the base calibration")
         sat, _ = detect_saturation(
             gc, base.replace(gyro_channels=(3, 4, 5), acc_channels=(0, 1, 2)), rest_level=bias
         )

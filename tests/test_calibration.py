@@ -217,6 +217,17 @@ def test_fit_from_one_set():
         fit_calibration([])
 
 
+def test_fit_without_static_start_uses_base_bias(scrambled_rigs):
+    rig = scrambled_rigs[0]
+    k = rig.static_samples + 50
+    moving = RawImu("moving", rig.raw_imu.ts[k:], rig.raw_imu.counts[k:])
+    base = SCRAMBLED.replace(gyro_bias=tuple(rig.gyro_bias_counts))
+    c = fit_calibration([(moving, rig.vicon)], base=base)
+    assert c.gyro_channels == SCRAMBLED.gyro_channels
+    np.testing.assert_allclose(c.gyro_scale, SCRAMBLED.gyro_scale, rtol=0.01)
+    np.testing.assert_allclose(c.gyro_bias, rig.gyro_bias_counts, atol=1e-9)
+
+
 def test_clock_offset():
     rig = make_rig(12, with_camera=False, vicon_clock_offset_s=0.12)
     off = estimate_clock_offset(rig.raw_imu, rig.vicon, rig.calibration)

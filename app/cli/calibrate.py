@@ -33,6 +33,9 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     p.add_argument("--data", type=Path, default=None,
                    help="a course folder (imu/, vicon/): use every set that has VICON")
     p.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
+    p.add_argument("--base", type=Path, default=None,
+                   help="calibration JSON giving the clip levels and the gyro bias of sets "
+                        "without a static start (default: the shipped calibration)")
     p.add_argument("--report", type=Path, default=None,
                    help="also write the per-set fit diagnostics as JSON")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
@@ -76,8 +79,11 @@ def run(args: argparse.Namespace) -> int:
     loaded = []
     for imu_path, vicon_path in tqdm(files, desc="loading", unit="set", disable=args.quiet):
         loaded.append((load_imu(imu_path), load_vicon(vicon_path)))
+    from core.calibration import Calibration, default_calibration
+
+    base = default_calibration() if args.base is None else Calibration.from_json(args.base)
     fit = fit_calibration_detailed(
-        loaded, progress=None if args.quiet else (lambda m: tqdm.write("  " + m))
+        loaded, base=base, progress=None if args.quiet else (lambda m: tqdm.write("  " + m))
     )
     text = fit.calibration.to_json()
     from core.io import atomic_write_bytes
