@@ -127,6 +127,16 @@ def test_static_period_survives_a_glitch_and_is_zero_when_moving():
     assert detect_static_period(rig.raw_imu.ts[start:], g[start:]) == 0
 
 
+def test_static_period_edge_cases():
+    rng = np.random.default_rng(0)
+    ts = np.cumsum(rng.uniform(0.006, 0.014, 800))
+    still = np.round(370 + rng.normal(0, 0.55, (800, 3)))
+    assert detect_static_period(ts, still) == 800  # never moves
+    assert detect_static_period(ts[:20], still[:20]) == 0  # too short to call it static
+    ramp = still + np.linspace(0, 200, 800)[:, None]  # moving from the first sample
+    assert detect_static_period(ts, ramp) == 0
+
+
 # ---------------------------------------------------------------------------- calibrate()
 
 
