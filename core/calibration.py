@@ -330,7 +330,6 @@ def detect_static_period(
         raw_dev = np.abs(g - level) > np.maximum(2.0 * sigma, 1.0)
         while k > 0 and raw_dev[k - 1].any():
             k -= 1
-        # the centered mean reacts (smooth // 2) samples early; compensate only if backed off
         return k
 
     end = find_end(ref)
