@@ -1,0 +1,461 @@
+"""The app's state and its handlers, independent of viser (unit-testable without a browser).
+
+One :class:`AppState` is shared by every browser tab, so all tabs see the same dataset, time,
+estimate, cost history and panorama. GUI callbacks call the handler methods below; the state
+changes, then notifies listeners with the names of the *topics* that changed (``"dataset"``,
+``"time"``, ``"estimate"``, ``"cost"``, ``"panorama"``, ``"status"``). The viser side
+(:mod:`app.server`) coalesces those notifications and redraws at a throttled rate, so a worker
+that publishes 100 times a second does not flood the browsers.
+
+Threads: the optimiser (:mod:`app.optimizer_worker`), the stitcher (:mod:`app.stitch_worker`)
+and the timeline player (:mod:`app.timeline`) each run in their own daemon thread; loading a
+dataset runs in the caller's thread (viser runs callbacks in a thread pool, not on its event
+loop).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, build_dataset, load_uploaded
+from app.optimizer_worker import OptimizerSnapshot, OptimizerWorker
+from app.stitch_worker import StitchProgress, StitchWorker
+from app.timeline import Player
+from core import quaternion as Q
+from core.data import Camera, ImuSamples, RawImu, Vicon
+from core.errors import DataError, ImuPanoramaError
+
+Listener = Callable[[set[str]], None]
+
+#: Projections offered in the "Projection" dropdown.
+PROJECTIONS: tuple[str, ...] = ("spherical", "cylindrical")
+
+
+class AppState:
+    """Datasets, the current time and the workers that act on the current dataset.
+
+    Args:
+        datasets: name -> zero-argument loader returning a :class:`Dataset` (loaded lazily
+            on selection; the first one is loaded by :meth:`start`), or a pair ``(dataset,
+            camera loader)`` whose camera is loaded in the background and attached later.
+        export_dir: if given, "Export panorama PNG" also writes the PNG there (never
+            overwriting: temporary name + rename, refusing an existing name).
+        upload_limit: uploads above this many bytes are refused.
+        panorama_width: width of the full-resolution panorama, pixels.
+    """
+
+    def __init__(
+        self,
+        datasets: dict[str, Callable[[], Dataset]],
+        export_dir: str | Path | None = None,
+        upload_limit: int = DEFAULT_UPLOAD_LIMIT,
+        panorama_width: int = 1920,
+    ) -> None:
+        if not datasets:
+            raise DataError(None, "no dataset to show")
+        self.loaders: dict[str, Callable[[], Any]] = dict(datasets)
+        self.camera_pending = False
+        self.export_dir = Path(export_dir) if export_dir is not None else None
+        self.upload_limit = int(upload_limit)
+        self.panorama_width = int(panorama_width)
+        self._lock = threading.RLock()
+        self._listeners: list[Listener] = []
+        self.dataset: Dataset | None = None
+        self.last_error: str | None = None
+        self.time = 0.0  # seconds from the first IMU sample
+        self.optimizer: OptimizerWorker | None = None
+        self.stitcher: StitchWorker | None = None
+        self.projection = PROJECTIONS[0]
+        self.follow_timeline = True
+        self._stitched_version = -1
+        self._metrics_cache: tuple[int, dict[str, Any]] | None = None
+        self.player = Player(lambda: self.time, lambda: self.duration, self.set_time,
+                             on_state=lambda _p: self._notify({"status"}))
+
+    # ------------------------------------------------------------------ listeners
+    def add_listener(self, fn: Listener) -> None:
+        self._listeners.append(fn)
+
+    def _notify(self, topics: set[str]) -> None:
+        for fn in list(self._listeners):
+            fn(set(topics))
+
+    # ------------------------------------------------------------------ datasets
+    @property
+    def dataset_names(self) -> list[str]:
+        return list(self.loaders)
+
+    def start(self, name: str | None = None) -> None:
+        """Load the first (or named) dataset and warm the optimiser up in the background."""
+        self.select_dataset(name or next(iter(self.loaders)))
+
+    def select_dataset(self, name: str) -> Dataset:
+        """Load dataset ``name`` and make it current; on failure the previous one stays."""
+        if name not in self.loaders:
+            raise DataError(name, "no such dataset")
+        if self.dataset is not None and self.dataset.name == name:
+            return self.dataset
+        loaded = self.loaders[name]()  # may raise: nothing has changed yet
+        camera_loader = None
+        if isinstance(loaded, tuple):
+            loaded, camera_loader = loaded
+        self.set_dataset(loaded)
+        if camera_loader is not None:
+            self.camera_pending = True
+            threading.Thread(target=self._load_camera, args=(loaded, camera_loader),
+                             name="camera-load", daemon=True).start()
+        return loaded
+
+    def _load_camera(self, ds: Dataset, loader: Callable[[], Camera | None]) -> None:
+        try:
+            cam = loader()
+        except Exception as err:  # report; the dataset stays usable without a camera
+            self.camera_pending = False
+            self.last_error = f"camera: {err}"
+            self._notify({"panorama", "status"})
+            return
+        self.attach_camera(ds, cam)
+
+    def attach_camera(self, ds: Dataset, camera: Camera | None) -> None:
+        """Give dataset ``ds`` its camera frames (keeps the optimiser and its estimate)."""
+        import dataclasses
+
+        with self._lock:
+            self.camera_pending = False
+            if camera is None:
+                self._notify({"panorama"})
+                return
+            full = dataclasses.replace(ds, camera=camera)
+            self.loaders[ds.name] = lambda d=full: d
+            if self.dataset is not ds:  # the user moved on; used when re-selected
+                return
+            self.dataset = full
+            self.stitcher = StitchWorker(camera, on_update=self._on_stitch,
+                                         width=self.panorama_width, projection=self.projection)
+            self.stitcher.set_orientation(full.ts, self.estimate)
+            self._stitched_version = self.snapshot.version
+            self._retarget_stitch()
+        self._notify({"dataset", "time", "panorama"})
+
+    def set_dataset(self, ds: Dataset) -> None:
+        """Make ``ds`` current: new optimiser and stitcher, time back to 0."""
+        with self._lock:
+            self.player.pause()
+            old_opt, old_st = self.optimizer, self.stitcher
+            self.dataset = ds
+            if ds.name not in self.loaders:
+                self.loaders[ds.name] = lambda d=ds: d
+            self.time = 0.0
+            self.camera_pending = False
+            self._metrics_cache = None
+            self.optimizer = OptimizerWorker(ds.samples, ds.q0, on_update=self._on_optimizer)
+            self.optimizer.warm_up()
+            self.stitcher = None
+            if ds.camera is not None and len(ds.camera) > 0:
+                self.stitcher = StitchWorker(ds.camera, on_update=self._on_stitch,
+                                             width=self.panorama_width,
+                                             projection=self.projection)
+                self.stitcher.set_orientation(ds.ts, self.estimate)
+                self._stitched_version = self.optimizer.snapshot.version
+                self._retarget_stitch()
+        for w in (old_opt, old_st):
+            if w is not None:
+                w.close()
+        self._notify({"dataset", "time", "estimate", "cost", "panorama", "status"})
+
+    def upload(self, kind: str, filename: str, content: bytes) -> Dataset:
+        """Handle an uploaded IMU / VICON / camera file.
+
+        An IMU file becomes a new dataset ``"upload: <name>"`` (added to the dropdown); a VICON or
+        camera file is attached to the current dataset. A file that fails validation raises a
+        :class:`DataError` (shown as a notification) and the current dataset stays as it was.
+        """
+        obj = load_uploaded(kind, filename, content, limit=self.upload_limit)
+        cur = self.dataset
+        if kind == "imu":
+            name = f"upload: {Path(filename).name}"
+            if isinstance(obj, RawImu):
+                ds = build_dataset(name, obj)
+            else:
+                samples = getattr(obj, "samples", obj)
+                if not isinstance(samples, ImuSamples):
+                    raise DataError(filename, "not an IMU recording")
+                ds = build_dataset(name, None, samples=samples)
+        elif cur is None:
+            raise DataError(filename, "load an IMU file first")
+        elif kind == "vicon":
+            assert isinstance(obj, Vicon)
+            ds = build_dataset(f"{cur.name} + {Path(filename).name}", cur.raw, obj, cur.camera,
+                               samples=cur.samples if cur.raw is None else None)
+        else:
+            assert isinstance(obj, Camera)
+            ds = build_dataset(f"{cur.name} + {Path(filename).name}", cur.raw, cur.vicon, obj,
+                               samples=cur.samples if cur.raw is None else None)
+        self.loaders[ds.name] = lambda d=ds: d
+        self.set_dataset(ds)
+        return ds
+
+    # ------------------------------------------------------------------ time
+    @property
+    def duration(self) -> float:
+        return self.dataset.duration if self.dataset is not None else 0.0
+
+    def set_time(self, t: float) -> float:
+        """Move every view to ``t`` seconds from the start (clamped); returns the time used."""
+        t = float(np.clip(float(t), 0.0, self.duration))
+        if t == self.time:
+            return t
+        self.time = t
+        self._retarget_stitch()
+        self._notify({"time"})
+        return t
+
+    def step(self, direction: int) -> float:
+        """Step to the next (``+1``) or previous (``-1``) camera frame (0.1 s without camera)."""
+        ds = self.dataset
+        if ds is None:
+            return 0.0
+        if ds.camera is not None and len(ds.camera) > 0:
+            rel = ds.camera.ts - ds.t0
+            if direction > 0:
+                i = int(np.searchsorted(rel, self.time + 1e-6, side="right"))
+                return self.set_time(rel[min(i, len(rel) - 1)] if i < len(rel) else self.duration)
+            i = int(np.searchsorted(rel, self.time - 1e-6, side="left")) - 1
+            return self.set_time(rel[i] if i >= 0 else 0.0)
+        return self.set_time(self.time + 0.1 * (1 if direction > 0 else -1))
+
+    # ------------------------------------------------------------------ views' queries
+    @property
+    def estimate(self) -> np.ndarray:
+        """(N, 4) current estimate: the optimiser's last good trajectory, else integration."""
+        ds = self.dataset
+        assert ds is not None
+        snap = self.optimizer.snapshot if self.optimizer else None
+        if snap is not None and snap.trajectory is not None:
+            return snap.trajectory
+        return ds.integration
+
+    @property
+    def snapshot(self) -> OptimizerSnapshot:
+        return self.optimizer.snapshot if self.optimizer else OptimizerSnapshot()
+
+    def poses_at(self, t: float | None = None) -> dict[str, np.ndarray | None]:
+        """wxyz (body -> world) of ``estimate``, ``vicon`` and ``integration`` at time ``t``.
+
+        VICON is None outside its time range or without VICON.
+        """
+        ds = self.dataset
+        assert ds is not None
+        tq = np.array([ds.t0 + (self.time if t is None else float(t))])
+        out: dict[str, np.ndarray | None] = {
+            "estimate": Q.slerp(ds.ts, self.estimate, tq)[0],
+            "integration": Q.slerp(ds.ts, ds.integration, tq)[0],
+            "vicon": None,
+        }
+        if ds.vicon is not None and ds.vicon_quat is not None and len(ds.vicon) > 1:
+            # Within a second of VICON's range, show its first / last frame.
+            vts = ds.vicon.ts
+            tv = np.where(np.abs(tq - np.clip(tq, vts[0], vts[-1])) <= 1.0,
+                          np.clip(tq, vts[0], vts[-1]), tq)
+            q = Q.slerp(vts, ds.vicon_quat, tv)[0]
+            out["vicon"] = q if np.isfinite(q).all() else None
+        for k in ("estimate", "integration"):
+            q = out[k]
+            if q is not None and not np.isfinite(q).all():
+                out[k] = None
+        return out
+
+    def camera_frame_at(self, t: float | None = None) -> tuple[int, np.ndarray] | None:
+        """``(index, frame (H, W, 3) uint8)`` of the last camera frame at or before ``t``."""
+        ds = self.dataset
+        if ds is None or ds.camera is None or len(ds.camera) == 0:
+            return None
+        tt = ds.t0 + (self.time if t is None else float(t))
+        i = int(np.searchsorted(ds.camera.ts, tt, side="right")) - 1
+        i = max(i, 0)
+        return i, np.asarray(ds.camera.frames[i])
+
+    def rpy_series(self, max_points: int = 800) -> dict[str, Any]:
+        """Roll / pitch / yaw in degrees over time (decimated) for the plots.
+
+        Returns ``{"t": (P,), "estimate": (P, 3), "integration": (P, 3), "vicon": (P, 3) or
+        None}``, all on the same time axis (seconds from start); VICON is slerped onto it.
+        """
+        ds = self.dataset
+        assert ds is not None
+        step = max(1, int(np.ceil(len(ds.ts) / max_points)))
+        idx = np.arange(0, len(ds.ts), step)
+        ts = ds.ts[idx]
+        out: dict[str, Any] = {"t": ts - ds.t0}
+        out["estimate"] = np.degrees(Q.to_euler_zyx(self.estimate[idx]))
+        out["integration"] = np.degrees(Q.to_euler_zyx(ds.integration[idx]))
+        out["vicon"] = None
+        if ds.vicon is not None and ds.vicon_quat is not None and len(ds.vicon) > 1:
+            out["vicon"] = np.degrees(Q.to_euler_zyx(Q.slerp(ds.vicon.ts, ds.vicon_quat, ts)))
+        return out
+
+    def metrics(self) -> dict[str, Any]:
+        """MAE / RMSE roll, pitch, yaw vs VICON (degrees) of the estimate and of integration.
+
+        ``{"estimate": VsViconMetrics | None, "integration": ..., "error": str | None}``;
+        cached per estimate version.
+        """
+        ds = self.dataset
+        assert ds is not None
+        version = self.snapshot.version
+        cached = self._metrics_cache
+        if cached is not None and cached[0] == version:
+            return cached[1]
+        out: dict[str, Any] = {"estimate": None, "integration": None, "error": None}
+        if ds.vicon is None:
+            out["error"] = "no VICON for this dataset"
+        else:
+            from core.evaluation import evaluate_vicon
+
+            try:
+                out["estimate"] = evaluate_vicon(ds.ts, self.estimate, ds.vicon)
+                out["integration"] = evaluate_vicon(ds.ts, ds.integration, ds.vicon)
+            except ImuPanoramaError as err:
+                out["error"] = str(err)
+        self._metrics_cache = (version, out)
+        return out
+
+    # ------------------------------------------------------------------ optimiser
+    def run_optimizer(self, iterations: int, learning_rate: float,
+                      w_motion: float = 1.0, w_gravity: float = 1.0) -> None:
+        """Run (or continue) PGD for ``iterations`` more iterations in the worker."""
+        if self.optimizer is None:
+            raise DataError(None, "no dataset loaded")
+        if not 1e-7 <= learning_rate <= 1.0:
+            raise DataError("Learning rate", f"{learning_rate:g} is outside [1e-7, 1]")
+        if iterations < 1:
+            raise DataError("Iterations", "must be at least 1")
+        self.optimizer.run(iterations, learning_rate, w_motion, w_gravity)
+
+    def set_learning_rate(self, lr: float) -> None:
+        """Change the step size; a running optimiser uses it from its next chunk."""
+        if not 1e-7 <= lr <= 1.0:
+            raise DataError("Learning rate", f"{lr:g} is outside [1e-7, 1]")
+        if self.optimizer is not None:
+            self.optimizer.set_learning_rate(lr)
+        self._notify({"status"})
+
+    def pause_optimizer(self) -> None:
+        if self.optimizer is not None:
+            self.optimizer.pause()
+
+    def reset_optimizer(self) -> None:
+        if self.optimizer is not None:
+            self.optimizer.reset()
+
+    def _on_optimizer(self, snap: OptimizerSnapshot) -> None:
+        topics = {"cost", "status"}
+        if snap.version != getattr(self, "_last_opt_version", -1):
+            self._last_opt_version = snap.version
+            topics.add("estimate")
+        self._maybe_restitch(snap)
+        self._notify(topics)
+
+    # ------------------------------------------------------------------ panorama
+    def set_projection(self, name: str) -> None:
+        if name not in PROJECTIONS:
+            raise DataError("Projection", f"unknown projection {name!r}")
+        self.projection = name
+        if self.stitcher is not None:
+            self.stitcher.set_projection(name)
+        self._notify({"panorama"})
+
+    def set_follow_timeline(self, follow: bool) -> None:
+        self.follow_timeline = bool(follow)
+        self._retarget_stitch()
+
+    def stitch_all(self) -> None:
+        """Stitch every camera frame with the current estimate (stops following the timeline)."""
+        if self.stitcher is None:
+            raise DataError(None, "this dataset has no camera")
+        self.follow_timeline = False
+        self._maybe_restitch(self.snapshot, force=True)
+        self.stitcher.set_target_count(len(self.stitcher.camera))
+        self._notify({"panorama", "status"})
+
+    def _retarget_stitch(self) -> None:
+        st, ds = self.stitcher, self.dataset
+        if st is None or ds is None:
+            return
+        if self.follow_timeline:
+            st.set_target_time(ds.t0 + self.time)
+
+    def _maybe_restitch(self, snap: OptimizerSnapshot, force: bool = False) -> None:
+        """Refill the panorama with a new estimate, at most when the optimiser is idle."""
+        st, ds = self.stitcher, self.dataset
+        if st is None or ds is None or snap.version == self._stitched_version:
+            return
+        if not force and snap.status in ("running", "compiling"):
+            return  # restitch once the run ends; chunks would restart it constantly
+        self._stitched_version = snap.version
+        st.set_orientation(ds.ts, self.estimate)
+
+    def _on_stitch(self, progress: StitchProgress) -> None:
+        self._notify({"panorama"})
+
+    def panorama_png(self, wait: float = 30.0) -> bytes:
+        """The full-resolution panorama as PNG bytes (RGBA; alpha = coverage)."""
+        if self.stitcher is None:
+            raise DataError(None, "this dataset has no camera: no panorama to export")
+        self.stitcher.wait_idle(wait)
+        img = self.stitcher.image()
+        if img is None:
+            raise DataError(None, "the panorama is empty: play the timeline or press "
+                            "Stitch all frames first")
+        if img.ndim == 3 and img.shape[2] == 4:
+            bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGBA2BGRA)
+        else:
+            bgr = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2BGR)
+        ok, buf = cv2.imencode(".png", bgr)
+        if not ok:
+            raise DataError(None, "PNG encoding failed")
+        return buf.tobytes()
+
+    def export_filename(self) -> str:
+        """Default export name: dataset, projection and a UTC timestamp (unique per second)."""
+        ds = self.dataset
+        base = "".join(c if c.isalnum() or c in "-_" else "_" for c in (ds.name if ds else "x"))
+        stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+        return f"panorama-{base}-{self.projection}-{stamp}.png"
+
+    def export_panorama(self, filename: str | None = None) -> tuple[str, bytes, Path | None]:
+        """Encode the panorama; with ``export_dir`` also write it there.
+
+        Returns ``(filename, png bytes, written path or None)``. Writing goes through
+        :func:`core.io.atomic_write_bytes` (temporary name, then rename) and refuses an
+        existing file with :class:`core.errors.OutputExistsError`; a failed write leaves no
+        partial file.
+        """
+        name = Path(filename or self.export_filename()).name
+        data = self.panorama_png()
+        path = None
+        if self.export_dir is not None:
+            from core.io import atomic_write_bytes
+
+            path = self.export_dir / name
+            try:
+                atomic_write_bytes(path, data, force=False)
+            except OSError as err:
+                if isinstance(err, ImuPanoramaError):
+                    raise
+                raise DataError(path, f"could not write the PNG ({err.strerror or err})") from None
+        return name, data, path
+
+    # ------------------------------------------------------------------ shutdown
+    def close(self) -> None:
+        self.player.close()
+        for w in (self.optimizer, self.stitcher):
+            if w is not None:
+                w.close()
