@@ -7,11 +7,23 @@ centre, up at row 0). See ``docs/panorama.md``.
 """
 
 from .camera import AngularCamera, Camera, PinholeCamera, make_camera
+from .consistency import OverlapResult, overlap_error
+from .pipeline import FrameOrientations, StitchReport, frame_orientations, iter_frames, stitch
 from .projection import Cylindrical, Equirectangular, Projection, make_projection
 from .render import render_camera_frames, render_view
+from .stitcher import BLENDS, Stitcher
 
 __all__ = [
     "AngularCamera",
+    "BLENDS",
+    "FrameOrientations",
+    "OverlapResult",
+    "StitchReport",
+    "Stitcher",
+    "frame_orientations",
+    "iter_frames",
+    "overlap_error",
+    "stitch",
     "Camera",
     "Cylindrical",
     "Equirectangular",

@@ -148,28 +148,45 @@ def render_camera_frames(
     elif out.shape != shape or out.dtype != np.uint8:
         raise DataError("out", f"expected {shape} uint8, got {out.shape} {out.dtype}")
     gains = exposure_gains(k, gen, exposure_jitter) if exposure_jitter > 0 else np.ones(k)
-    buf = np.empty(shape[1:], dtype=np.uint8)
-    fbuf = np.empty(shape[1:], dtype=np.float32)
     size = int(np.prod(shape[1:]))
     # Gaussian noise: a pool of 4 frames' worth, read at a random offset per frame (drawing
     # fresh normals per frame would cost more than the rendering itself).
     pool = (gen.standard_normal(4 * size, dtype=np.float32) * np.float32(noise_std)
             if noise_std > 0 else None)
-    it: Iterable[int] = range(k)
+    # frames are rendered into a contiguous block; a course-layout (h, w, 3, K) target is then
+    # written block-transposed (frame by frame it would touch every cache line of the stack)
+    course = np.moveaxis(out, 0, -1)
+    transposed = k > 1 and not out[0].flags.c_contiguous and course.flags.c_contiguous
+    block = 64 if transposed else 1
+    blk = np.empty((block, *shape[1:]), dtype=np.uint8)
+    fbuf = np.empty(shape[1:], dtype=np.float32)
+    bar = None
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(it, desc="render frames", unit="frame")
-    for i in it:
-        rend.view(R[i], dst=buf)
-        if noise_std > 0 or gains[i] != 1.0:
-            np.multiply(buf, np.float32(gains[i]), out=fbuf, dtype=np.float32)
-            if pool is not None:
-                off = int(gen.integers(0, 3 * size))
-                fbuf += pool[off:off + size].reshape(shape[1:])
-            fbuf += 0.5
-            np.clip(fbuf, 0.0, 255.0, out=fbuf)
-            out[i] = fbuf.astype(np.uint8)
-        else:
-            out[i] = buf
+        bar = tqdm(total=k, desc="render frames", unit="frame")
+    for b0 in range(0, k, block):
+        b1 = min(b0 + block, k)
+        for i in range(b0, b1):
+            dst = blk[i - b0] if transposed else out[i]
+            if not dst.flags.c_contiguous:
+                dst = blk[0]
+            rend.view(R[i], dst=dst)
+            if pool is not None or gains[i] != 1.0:
+                np.multiply(dst, np.float32(gains[i]), out=fbuf, dtype=np.float32)
+                if pool is not None:
+                    off = int(gen.integers(0, 3 * size))
+                    fbuf += pool[off:off + size].reshape(shape[1:])
+                fbuf += 0.5
+                np.clip(fbuf, 0.0, 255.0, out=fbuf)
+                dst[...] = fbuf
+            if not transposed and dst is not out[i]:
+                out[i] = dst
+        if transposed:
+            flat = course.reshape(-1, k)
+            flat[:, b0:b1] = cv2.transpose(blk[:b1 - b0].reshape(b1 - b0, -1))
+        if bar is not None:
+            bar.update(b1 - b0)
+    if bar is not None:
+        bar.close()
     return out

@@ -1,0 +1,186 @@
+"""Batch stitching: orientation per camera frame, memory-friendly frame access, the stitch loop.
+
+The orientation of each frame is the slerp of the trajectory (estimate or VICON, wxyz body ->
+world) at the frame's timestamp; frames outside the trajectory's time range are skipped and
+counted. Frames are read block by block: the course stores frames as ``(H, W, 3, K)`` so one
+frame of the ``(K, H, W, 3)`` view touches a byte in every cache line of the whole stack;
+transposing blocks of frames keeps the reads sequential and the memory bounded.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core import quaternion as quat
+from core.data import Camera, Trajectory
+from core.errors import DataError
+
+from .stitcher import Stitcher
+
+#: frames transposed at a time when the stack is in the course's (H, W, 3, K) layout
+FRAME_BLOCK = 64
+
+
+@dataclass(frozen=True)
+class FrameOrientations:
+    """Orientation per camera frame.
+
+    Attributes:
+        R: (K, 3, 3) rotation body -> world per frame (NaN rows where skipped).
+        used: (K,) bool, True where the frame time lies inside the trajectory's range.
+    """
+
+    R: np.ndarray
+    used: np.ndarray
+
+    @property
+    def n_used(self) -> int:
+        return int(self.used.sum())
+
+    @property
+    def n_skipped(self) -> int:
+        return int((~self.used).sum())
+
+
+def frame_orientations(cam_ts: np.ndarray, traj_ts: np.ndarray, traj_quat: np.ndarray,
+                       time_offset: float = 0.0) -> FrameOrientations:
+    """Slerp the trajectory at the camera timestamps (seconds, same clock).
+
+    Args:
+        cam_ts: (K,) frame timestamps, seconds.
+        traj_ts: (N,) trajectory timestamps, seconds, increasing.
+        traj_quat: (N, 4) wxyz body -> world.
+        time_offset: added to ``cam_ts`` before the lookup (trajectory clock minus camera
+            clock), seconds.
+    """
+    cam_ts = np.asarray(cam_ts, dtype=np.float64)
+    q = quat.slerp(np.asarray(traj_ts, dtype=np.float64), np.asarray(traj_quat, np.float64),
+                   cam_ts + time_offset)
+    used = np.all(np.isfinite(q), axis=1)
+    R = np.full((cam_ts.shape[0], 3, 3), np.nan)
+    if used.any():
+        R[used] = quat.to_matrix(q[used])
+    return FrameOrientations(R=R, used=used)
+
+
+def rotations_from_matrices(cam_ts: np.ndarray, ref_ts: np.ndarray,
+                            ref_rots: np.ndarray) -> FrameOrientations:
+    """:func:`frame_orientations` for a reference given as rotation matrices (VICON)."""
+    return frame_orientations(cam_ts, ref_ts, quat.from_matrix(ref_rots))
+
+
+def iter_frames(frames: np.ndarray, indices: np.ndarray | None = None,
+                block: int = FRAME_BLOCK) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(k, frame)`` with ``frame`` a C-contiguous ``(H, W, 3)`` uint8 array.
+
+    ``frames`` is ``(K, H, W, 3)``; if it is the course's ``(H, W, 3, K)`` array seen through
+    a transposed view, frames are transposed ``block`` at a time (memory: one block), never
+    the whole stack. ``indices`` (increasing) selects frames (default: all).
+    """
+    if frames.ndim != 4 or frames.shape[3] != 3:
+        raise DataError("frames", f"expected (K, H, W, 3), got {frames.shape}")
+    K = frames.shape[0]
+    idx = np.arange(K) if indices is None else np.asarray(indices, dtype=np.int64)
+    if idx.size == 0:
+        return
+    course = np.moveaxis(frames, 0, -1)  # (H, W, 3, K)
+    if frames[0].flags.c_contiguous or not course.flags.c_contiguous:
+        for k in idx:
+            f = frames[int(k)]
+            yield int(k), (f if f.flags.c_contiguous else np.ascontiguousarray(f))
+        return
+    flat = course.reshape(-1, K)  # (H*W*3, K) view, frame axis contiguous
+    shape = frames.shape[1:]
+    pos = 0
+    while pos < idx.size:
+        start = int(idx[pos])
+        stop = min(start + block, K)
+        sel = idx[pos:][idx[pos:] < stop]
+        blk = cv2.transpose(flat[:, start:stop])  # (stop-start, H*W*3) contiguous
+        for k in sel:
+            yield int(k), blk[int(k) - start].reshape(shape)
+        pos += sel.size
+
+
+@dataclass(frozen=True)
+class StitchReport:
+    """Result of a batch stitch.
+
+    Attributes:
+        frames_used: frames placed on the panorama.
+        frames_skipped: frames without an orientation (outside the trajectory's time range).
+        frames_outside: frames whose view lies outside the projection (cylindrical poles).
+        coverage: fraction of the sphere covered, [0, 1].
+        stitch_seconds: wall time of the stitch loop (no loading or estimation).
+        frames_per_second: frames placed per second of ``stitch_seconds``.
+    """
+
+    frames_used: int
+    frames_skipped: int
+    frames_outside: int
+    coverage: float
+    stitch_seconds: float
+    frames_per_second: float
+
+    def to_dict(self) -> dict[str, float | int]:
+        return dict(self.__dict__)
+
+
+def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
+           progress: bool = False,
+           on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None
+           ) -> StitchReport:
+    """Add every frame with an orientation to ``stitcher`` (in time order).
+
+    Args:
+        stitcher: the (possibly non-empty) stitcher to fill.
+        camera: frames ``(K, H, W, 3)`` and timestamps.
+        orientations: per-frame rotations from :func:`frame_orientations`.
+        progress: show a tqdm progress bar.
+        on_frame: optional callback ``(k, frame, R)`` after each added frame.
+    """
+    if orientations.R.shape[0] != len(camera):
+        raise DataError(camera.source, f"{len(camera)} frames but {orientations.R.shape[0]} "
+                        "orientations")
+    idx = np.flatnonzero(orientations.used)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=idx.size, desc="stitch", unit="frame", mininterval=0.2)
+    outside0 = stitcher.frames_outside
+    added = 0
+    t0 = time.perf_counter()
+    try:
+        for k, frame in iter_frames(camera.frames, idx):
+            if stitcher.add(frame, orientations.R[k]):
+                added += 1
+            if on_frame is not None:
+                on_frame(k, frame, orientations.R[k])
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    seconds = time.perf_counter() - t0
+    return StitchReport(
+        frames_used=added,
+        frames_skipped=orientations.n_skipped,
+        frames_outside=stitcher.frames_outside - outside0,
+        coverage=stitcher.coverage,
+        stitch_seconds=seconds,
+        frames_per_second=added / seconds if seconds > 0 else float("nan"),
+    )
+
+
+def stitch_trajectory(camera: Camera, traj: Trajectory, stitcher: Stitcher | None = None,
+                      progress: bool = False) -> tuple[Stitcher, StitchReport]:
+    """Convenience: orientations from ``traj`` then :func:`stitch` (default stitcher)."""
+    st = stitcher if stitcher is not None else Stitcher()
+    ori = frame_orientations(camera.ts, traj.ts, traj.quat)
+    return st, stitch(st, camera, ori, progress=progress)
