@@ -48,21 +48,31 @@ def normalize(q: Array) -> Array:
     return q / xp.sqrt(xp.sum(q * q, axis=-1, keepdims=True))
 
 
+def multiply_wxyz(p: tuple[Array, Array, Array, Array],
+                  q: tuple[Array, Array, Array, Array]) -> tuple[Array, Array, Array, Array]:
+    """Hamilton product on quaternions given as component tuples ``(w, x, y, z)``.
+
+    Each component is an array of any (broadcastable) shape; this is the structure-of-arrays
+    form the fast PGD gradient uses (components contiguous along time). :func:`multiply` is
+    this function applied to the last axis.
+    """
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
 def multiply(p: Array, q: Array) -> Array:
     """Hamilton product ``p o q`` (broadcast over leading axes)."""
     p, q = _as_array(p), _as_array(q)
     xp = xp_of(p, q)
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return xp.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
+    prod = multiply_wxyz((p[..., 0], p[..., 1], p[..., 2], p[..., 3]),
+                         (q[..., 0], q[..., 1], q[..., 2], q[..., 3]))
+    return xp.stack(prod, axis=-1)
 
 
 def conjugate(q: Array) -> Array:

@@ -1,0 +1,378 @@
+"""Step-wise projected gradient descent (PGD) on the seed cost.
+
+``q <- normalise(q - alpha * grad c(q))`` for q_1..q_{N-1} (q_0 fixed), started from plain
+gyro integration. Iterations are fused: one jitted call (``jax.lax.fori_loop``) runs up to
+``chunk`` iterations; the learning rate, the number of iterations of the call and the term
+weights are *traced* arguments, so changing them never recompiles. The compiled executable is
+built once per optimizer (ahead of time: ``jit(...).lower(...).compile()``).
+
+The object is driven step-wise (the app runs :meth:`PGDOptimizer.run` in a worker thread and
+reads :attr:`PGDOptimizer.cost_history` / :attr:`PGDOptimizer.trajectory` from another; reads
+are consistent snapshots taken under a lock). Cost records are per iteration: record ``k``
+holds the cost of the estimate after ``k`` updates (record 0 = the initial estimate), so the
+last record is always the cost of :attr:`PGDOptimizer.trajectory`.
+
+Divergence: if a cost is NaN/inf or exceeds ``divergence_factor`` times the best cost seen, the
+run stops, the estimate of the last good iteration is restored (re-running that part of the
+chunk) and :attr:`PGDOptimizer.status` says so.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from core import quaternion as quat
+from core.cost import CostInputs, SeedCost, pack, prepare_inputs, unpack
+from core.data import ImuSamples
+from core.errors import DataError, EstimationError
+from core.integration import integrate
+
+
+@dataclass(frozen=True)
+class PGDConfig:
+    """Parameters of projected gradient descent.
+
+    Attributes:
+        learning_rate: step size alpha (cost units per quaternion unit; default 0.02 — the
+            seed cost converges for 0.01-0.03 on the course sets; see docs/estimation.md).
+        iterations: iterations of :meth:`PGDOptimizer.run` without an argument (default 200).
+        tol: stop when the relative cost decrease of one iteration, ``(c_{k-1} - c_k) /
+            c_{k-1}``, is in ``[0, tol)``; 0 runs all iterations (default 0).
+        chunk: iterations fused into one jitted call (default 10); stop, learning-rate
+            changes and progress callbacks act between chunks.
+        motion_weight: weight w_m of the motion term (default 1, the seed's).
+        gravity_weight: weight w_g of the gravity term (default 1, the seed's).
+        gradient: ``"analytic"`` (closed form, fast, default) or ``"autodiff"`` (JAX
+            reverse mode, the reference).
+        divergence_factor: a cost above this multiple of the best cost so far counts as
+            divergence (default 10).
+        dtype: device dtype, ``"float32"`` (default) or ``"float64"`` (needs
+            ``jax_enable_x64``).
+    """
+
+    learning_rate: float = 0.02
+    iterations: int = 200
+    tol: float = 0.0
+    chunk: int = 10
+    motion_weight: float = 1.0
+    gravity_weight: float = 1.0
+    gradient: Literal["analytic", "autodiff"] = "analytic"
+    divergence_factor: float = 10.0
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be > 0, got {self.learning_rate}")
+        if self.iterations < 0 or self.chunk < 1:
+            raise ValueError(f"need iterations >= 0 and chunk >= 1, got {self.iterations}, "
+                             f"{self.chunk}")
+        if not (self.tol >= 0):
+            raise ValueError(f"tol must be >= 0, got {self.tol}")
+        if self.gradient not in ("analytic", "autodiff"):
+            raise ValueError(f"gradient must be 'analytic' or 'autodiff', got {self.gradient!r}")
+        if not self.divergence_factor > 1:
+            raise ValueError(f"divergence_factor must be > 1, got {self.divergence_factor}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+
+
+@dataclass(frozen=True)
+class CostRecord:
+    """Cost of the estimate after ``iteration`` updates.
+
+    Attributes:
+        iteration: number of PGD updates applied (0 = initial estimate).
+        total: weighted total cost.
+        terms: weighted value of each term by name (e.g. ``{"motion": ..., "gravity": ...}``).
+        learning_rate: the step size of the update that produced this estimate (for record 0,
+            the configured one).
+    """
+
+    iteration: int
+    total: float
+    terms: Mapping[str, float]
+    learning_rate: float
+
+
+ProgressCallback = Callable[[int, float], None]
+
+
+class PGDOptimizer:
+    """Projected gradient descent on the seed cost, driven step by step.
+
+    Args:
+        samples: calibrated IMU samples (ts s, gyro rad/s body, acc g body), N >= 2.
+        q0: (4,) fixed initial orientation, wxyz body -> world.
+        config: :class:`PGDConfig` (defaults if None).
+        init: (N, 4) initial trajectory (default: plain integration from ``q0``); its first
+            row is replaced by ``q0``; rows are normalised.
+        cost: the cost (default: the seed cost with ``config``'s weights). Weights of terms
+            named ``motion``/``gravity`` are taken from ``config``.
+        progress: optional ``callback(iteration, total_cost)`` called after every chunk.
+
+    Attributes:
+        compile_seconds: time spent tracing + compiling (once).
+        optimize_seconds: time spent in the iterations (compiled calls), accumulated.
+        trace_count: how many times the chunk function was traced (1 after compiling; a
+            learning-rate change must not increase it).
+    """
+
+    def __init__(
+        self,
+        samples: ImuSamples,
+        q0: Any,
+        config: PGDConfig | None = None,
+        init: np.ndarray | None = None,
+        cost: SeedCost | None = None,
+        progress: ProgressCallback | None = None,
+    ) -> None:
+        self.config = config or PGDConfig()
+        self.samples = samples
+        self.progress = progress
+        dtype = jnp.float64 if self.config.dtype == "float64" else jnp.float32
+        if dtype == jnp.float64 and not jax.config.read("jax_enable_x64"):
+            raise ValueError("dtype float64 needs jax_enable_x64")
+        self._dtype = dtype
+        self.inputs: CostInputs = prepare_inputs(samples, q0, dtype=dtype)
+        q0n = np.asarray(q0, dtype=np.float64).reshape(4)
+        q0n = q0n / np.linalg.norm(q0n)
+        if init is None:
+            init = integrate(samples, q0n)
+        init = np.array(init, dtype=np.float64)
+        if init.shape != (len(samples), 4) or not np.all(np.isfinite(init)):
+            raise DataError(samples.source, f"init trajectory must be finite ({len(samples)}, 4), "
+                                            f"got shape {init.shape}")
+        init[0] = q0n
+        init = quat.normalize(init)
+        self.cost = cost or SeedCost.with_weights(self.config.motion_weight,
+                                                  self.config.gravity_weight)
+        w = self.cost.default_weights()
+        for i, name in enumerate(self.cost.names):
+            if name == "motion":
+                w[i] = self.config.motion_weight
+            elif name == "gravity":
+                w[i] = self.config.gravity_weight
+        self._weights = jnp.asarray(w, dtype=dtype)
+
+        self._lock = threading.Lock()  # guards state, records, flags (short sections)
+        self._step_lock = threading.Lock()  # serialises stepping (one chunk at a time)
+        self._stop = threading.Event()
+        self._state = jnp.asarray(pack(init), dtype=dtype)  # padded (4, N+1)
+        self._records: list[CostRecord] = []
+        self._lr = float(self.config.learning_rate)
+        self._best = math.inf
+        self._compiled: Any = None
+        self.trace_count = 0
+        self.compile_seconds = 0.0
+        self.optimize_seconds = 0.0
+        self.converged = False
+        self.diverged = False
+        self.status = "not started"
+
+    # ---------------------------------------------------------------------------------------
+    # compiled chunk
+
+    def _chunk_fn(self) -> Callable[..., tuple[Any, Any]]:
+        cost, gradient, chunk = self.cost, self.config.gradient, self.config.chunk
+        n = self.inputs.n
+
+        def run_chunk(Q: Any, lr: Any, n_iter: Any, weights: Any, inputs: CostInputs):
+            self.trace_count += 1  # Python side effect: runs only while tracing
+            hist = jnp.zeros((chunk + 1, len(cost.terms)), dtype=Q.dtype)
+
+            def body(i: Any, carry: tuple[Any, Any]) -> tuple[Any, Any]:
+                Qc, h = carry
+                vals, g = cost.value_and_grad(Qc, inputs, weights, gradient=gradient)
+                un = jnp.stack([Qc[k, 1:n] - lr * g[k] for k in range(4)])
+                un = jax.lax.optimization_barrier(un)  # materialise before normalising
+                inv = jax.lax.rsqrt(jnp.sum(un * un, axis=0, keepdims=True))
+                return Qc.at[:, 1:n].set(un * inv), h.at[i].set(vals)
+
+            Q, hist = jax.lax.fori_loop(0, n_iter, body, (Q, hist))
+            if gradient == "analytic":  # same value definitions as inside the loop
+                final = cost.value_and_grad(Q, inputs, weights, gradient="analytic")[0]
+            else:
+                final = cost.term_values(Q, inputs, weights)
+            return Q, hist.at[n_iter].set(final)
+
+        return run_chunk
+
+    def compile(self) -> None:
+        """Trace and compile the fused chunk (idempotent); records the initial cost."""
+        with self._step_lock:
+            if self._compiled is not None:
+                return
+            t0 = time.perf_counter()
+            args = (self._state, jnp.asarray(self._lr, self._dtype), jnp.asarray(0, jnp.int32),
+                    self._weights, self.inputs)
+            self._compiled = jax.jit(self._chunk_fn()).lower(*args).compile()
+            self.compile_seconds = time.perf_counter() - t0
+            _, hist = self._compiled(*args)
+            vals = np.asarray(hist[0], dtype=np.float64)
+            with self._lock:
+                self._records.append(self._record(0, vals, self._lr))
+                self._best = self._records[0].total
+                self.status = "ready"
+
+    def _record(self, iteration: int, vals: np.ndarray, lr: float) -> CostRecord:
+        terms = MappingProxyType({name: float(v) for name, v in zip(self.cost.names, vals,
+                                                                    strict=True)})
+        return CostRecord(iteration, float(np.sum(vals)), terms, lr)
+
+    def _call(self, Q: Any, lr: float, n_iter: int) -> tuple[Any, np.ndarray]:
+        t0 = time.perf_counter()
+        Qn, hist = self._compiled(Q, jnp.asarray(lr, self._dtype), jnp.asarray(n_iter, jnp.int32),
+                                  self._weights, self.inputs)
+        hist = np.asarray(hist, dtype=np.float64)  # blocks until done
+        self.optimize_seconds += time.perf_counter() - t0
+        return Qn, hist
+
+    # ---------------------------------------------------------------------------------------
+    # stepping
+
+    def step_chunk(self, n: int | None = None) -> int:
+        """Run one fused call of ``min(n, chunk)`` iterations; returns iterations kept.
+
+        Updates the cost history, the convergence / divergence flags and the status. Returns 0
+        (and changes nothing) if ``n == 0``.
+        """
+        self.compile()
+        k = self.config.chunk if n is None else max(0, min(int(n), self.config.chunk))
+        if k == 0:
+            return 0
+        with self._step_lock:
+            return self._step_chunk(k)
+
+    def _step_chunk(self, k: int) -> int:
+        with self._lock:
+            Q0, lr, start = self._state, self._lr, self._records[-1].iteration
+            prev_total = self._records[-1].total
+        Qn, hist = self._call(Q0, lr, k)
+        totals = hist[1 : k + 1].sum(axis=1)
+        best = np.minimum.accumulate(np.concatenate([[self._best], totals]))[:-1]
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(totals) | (totals > self.config.divergence_factor * best)
+        if np.any(bad):
+            j = int(np.argmax(bad))  # updates before the first bad one are kept
+            value = totals[j]
+            if j > 0:
+                Qn, hist = self._call(Q0, lr, j)
+            else:
+                Qn = Q0
+            msg = (f"diverged at iteration {start + j + 1}: cost {value:.6g} (best "
+                   f"{best[j]:.6g}) at learning rate {lr:g}; kept the estimate of iteration "
+                   f"{start + j}. Lower the learning rate.")
+            keep = j
+        else:
+            keep, msg = k, None
+        new = [self._record(start + i, hist[i], lr) for i in range(1, keep + 1)]
+        converged = False
+        if self.config.tol > 0:
+            last = prev_total
+            for r in new:
+                dec = (last - r.total) / last if last > 0 else 0.0
+                if 0 <= dec < self.config.tol:
+                    converged = True
+                    break
+                last = r.total
+        with self._lock:
+            self._state = Qn
+            self._records.extend(new)
+            if new:
+                self._best = min(self._best, min(r.total for r in new))
+            self.diverged = msg is not None
+            self.converged = converged
+            it = self._records[-1].iteration
+            if msg is not None:
+                self.status = msg
+            elif converged:
+                self.status = (f"converged at iteration {it} (relative decrease < "
+                               f"{self.config.tol:g})")
+            else:
+                self.status = f"iteration {it}, cost {self._records[-1].total:.6g}"
+        if self.progress is not None:
+            self.progress(it, self._records[-1].total)
+        return keep
+
+    def run(self, n: int | None = None) -> None:
+        """Run ``n`` iterations (default ``config.iterations``) in fused chunks.
+
+        Returns early after a chunk when :meth:`stop` was called, on convergence (``tol``) or
+        on divergence (see :attr:`status`). May be called again to continue.
+        """
+        remaining = self.config.iterations if n is None else int(n)
+        self._stop.clear()
+        self.compile()
+        with self._lock:
+            self.converged = False
+            self.diverged = False
+        while remaining > 0 and not self._stop.is_set():
+            done = self.step_chunk(min(remaining, self.config.chunk))
+            remaining -= done
+            if self.diverged or self.converged:
+                break
+        if self._stop.is_set() and not (self.diverged or self.converged):
+            with self._lock:
+                self.status = f"stopped at iteration {self._records[-1].iteration}"
+
+    def stop(self) -> None:
+        """Ask a running :meth:`run` (in another thread) to return after its current chunk."""
+        self._stop.set()
+
+    def set_learning_rate(self, alpha: float) -> None:
+        """Change the step size; takes effect at the next chunk, without recompiling."""
+        alpha = float(alpha)
+        if not (math.isfinite(alpha) and alpha > 0):
+            raise ValueError(f"learning rate must be > 0, got {alpha}")
+        with self._lock:
+            self._lr = alpha
+
+    # ---------------------------------------------------------------------------------------
+    # reading (thread-safe snapshots)
+
+    @property
+    def learning_rate(self) -> float:
+        """The step size used by the next chunk."""
+        with self._lock:
+            return self._lr
+
+    @property
+    def iteration(self) -> int:
+        """Number of updates applied to the current estimate."""
+        with self._lock:
+            return self._records[-1].iteration if self._records else 0
+
+    @property
+    def cost_history(self) -> tuple[CostRecord, ...]:
+        """Immutable snapshot of the cost records, increasing in ``iteration`` (empty before
+        :meth:`compile`)."""
+        with self._lock:
+            return tuple(self._records)
+
+    @property
+    def trajectory(self) -> np.ndarray:
+        """(N, 4) float64 unit quaternions, wxyz body -> world, of the current estimate (q_0
+        first)."""
+        with self._lock:
+            Q = self._state
+        q = np.asarray(unpack(np.asarray(Q)), dtype=np.float64)
+        if not np.all(np.isfinite(q)):
+            raise EstimationError("PGD estimate is not finite")
+        return quat.normalize(q)
+
+    def snapshot(self) -> tuple[np.ndarray, tuple[CostRecord, ...]]:
+        """Consistent (trajectory, cost_history) pair: the last record is the trajectory's cost."""
+        with self._lock:
+            Q, records = self._state, tuple(self._records)
+        q = quat.normalize(np.asarray(unpack(np.asarray(Q)), dtype=np.float64))
+        return q, records
