@@ -11,8 +11,8 @@ spans all columns up to that pole). For the pixels of the box the frame coordina
 of ``R^T d_w`` are evaluated exactly on a coarse grid (every 4 panorama pixels, using the
 separable grid ``d_w = (cos lat cos lon, cos lat sin lon, sin lat)``) and upsampled bilinearly
 (error ~0.01 frame pixel). The frame is then sampled bilinearly with ``cv2.remap``: with
-``blend="last"`` directly into the
-panorama (``BORDER_TRANSPARENT`` leaves pixels the frame does not see untouched), with
+``blend="last"`` into a scratch box whose fully-inside pixels (alpha 255) are copied onto the
+panorama, with
 ``blend="mean"`` as premultiplied ``(w r, w g, w b, w)`` added to float accumulators, ``w``
 the tent weight ``(1-|x|)(1-|y|)`` of the distance from the frame centre. Inverse mapping
 leaves no holes by construction; memory is the panorama plus one frame footprint.
@@ -37,8 +37,9 @@ BLENDS = ("last", "mean")
 _BORDER_N = 48
 #: footprint safety margin, panorama pixels
 _MARGIN_PX = 2
-#: remap maps are evaluated exactly every _MAP_STEP panorama pixels and upsampled
-_MAP_STEP = 4
+#: remap maps are evaluated exactly on a grid of at most this spacing (degrees, for a camera
+#: of ~277 px focal length; scaled by 1/sqrt(focal)) and upsampled: error ~0.01 frame px
+_MAP_STEP_DEG = 0.75
 #: directions further off the optical axis than 80 degrees are never sampled
 _COS_MAX_OFF_AXIS = math.cos(math.radians(80.0))
 _SENTINEL = -1.0e6
@@ -87,6 +88,10 @@ class Stitcher:
             np.sum(b * np.roll(b, -1, axis=0), axis=1), -1.0, 1.0))))
         h, w = self.camera.height, self.camera.width
         self._buffers: dict[str, np.ndarray] = {}
+        focal = self.camera.width / 2.0 / math.tan(math.radians(self.camera.hfov_deg) / 2.0)
+        step = math.radians(_MAP_STEP_DEG) * math.sqrt(277.0 / focal)
+        #: map grid step in panorama pixels (1 = exact maps)
+        self.map_step = max(1, int(step / (2.0 * math.pi / P.width)))
         self._src = np.empty((h, w, 4), dtype=np.uint8)
         self._src[..., 3] = 255
         if blend == "mean":
@@ -138,9 +143,16 @@ class Stitcher:
         if self.blend == "last":
             cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             for bx in boxes:
-                cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR,
-                          dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
-                          borderMode=cv2.BORDER_TRANSPARENT)
+                # Sample into a scratch box, then copy only pixels whose bilinear support lies
+                # fully inside the frame (alpha 255): cv2 writes a 1 px fringe outside the
+                # frame blended with transparent black, which must not overwrite the panorama.
+                hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
+                tmp = self._buffer("last", (hh, ww)).view(np.uint8).reshape(hh, ww, 4)
+                cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR, dst=tmp,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                # alpha == 255 <=> the pixel as little-endian int32 lies in [-2^24, -1]
+                full = cv2.inRange(tmp.view(np.int32)[..., 0], -(1 << 24), -1)
+                cv2.copyTo(tmp, full, dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1])
         else:
             cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             np.multiply(self._src, self._weight4, out=self._srcf)
@@ -238,13 +250,13 @@ class Stitcher:
         """``cv2.remap`` map ``(r1-r0, c1-c0, 2)`` float32 of frame (column, row) for a box.
 
         ``Rt`` is ``R^T`` (world -> body). The camera projection is evaluated exactly on a
-        coarse grid (every ``_MAP_STEP`` panorama pixels, extended one step beyond the box)
+        coarse grid (every ``map_step`` panorama pixels, extended one step beyond the box)
         and upsampled bilinearly; the map is smooth, so this is accurate to ~0.01 frame pixels
         (tested) at a fraction of the cost. Directions more than 80 degrees off the optical
         axis get a sentinel far outside the frame, so they (and cells mixing them with valid
         samples) are never sampled.
         """
-        S = _MAP_STEP
+        S = self.map_step
         P = self.projection
         hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
         jr, jc = (hh + 2 * S) // S + 1, (ww + 2 * S) // S + 1
@@ -272,6 +284,8 @@ class Stitcher:
             uv[..., 1] = v
         if any_bad:
             uv[bad] = _SENTINEL
+        if S == 1:
+            return uv[1:1 + hh, 1:1 + ww]
         buf = self._buffer("map", (jr * S, jc * S, 2))
         cv2.resize(uv, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
         return buf[S:S + hh, S:S + ww]
