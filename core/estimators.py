@@ -60,7 +60,8 @@ class EstimateResult:
         quat: (N, 4) wxyz body -> world, one row per IMU sample, unit norm.
         iterations: iterations run (0 for non-iterative methods).
         final_cost: cost of the returned trajectory (NaN if the method has no cost).
-        cost_history: (iterations + 1,) cost before the first and after each iteration.
+        cost_history: (iterations + 1,) total cost of the initial estimate and after each
+            iteration (empty for methods without a cost).
         term_history: per-term weighted cost history, name -> (iterations + 1,).
         seconds: wall time of the whole estimate (set by :func:`estimate`).
         compile_seconds: JIT compilation time (0 if none).
@@ -127,6 +128,38 @@ def from_function(
     return EstimatorSpec(name=name, description=description, run=run)
 
 
+def check_samples(samples: ImuSamples) -> None:
+    """Raise :class:`DataError` unless ``samples`` can be estimated on.
+
+    The containers do not validate (the loaders do), so samples built in memory are checked
+    here: ``ts`` (N,) finite, ``|t| <= 1e11`` s and strictly increasing; ``gyro`` and ``acc``
+    (N, 3) finite numbers.
+    """
+    src = samples.source
+    ts = np.asarray(samples.ts)
+    if ts.ndim != 1 or ts.dtype.kind not in "iuf":
+        raise DataError(src, f"timestamps must be a (N,) numeric array, got {ts.shape} {ts.dtype}")
+    n = ts.shape[0]
+    for name in ("gyro", "acc"):
+        a = np.asarray(getattr(samples, name))
+        if a.shape != (n, 3) or a.dtype.kind not in "iuf":
+            raise DataError(src, f"{name} must be ({n}, 3) numbers, got {a.shape} {a.dtype}")
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise DataError(src, f"{name} is not finite (NaN or inf) at sample {k}")
+    ts = ts.astype(np.float64)
+    bad = ~(np.isfinite(ts) & (np.abs(ts) <= 1e11))
+    if bad.any():
+        raise DataError(src, f"timestamp {ts[int(np.argmax(bad))]!r} at sample "
+                        f"{int(np.argmax(bad))} is not finite seconds (|t| <= 1e11)")
+    step = np.diff(ts)
+    if not np.all(step > 0):
+        k = int(np.argmax(~(step > 0))) + 1
+        raise DataError(src, f"timestamps not strictly increasing at sample {k} "
+                        f"({ts[k]!r} after {ts[k - 1]!r})")
+
+
 def estimate(
     samples: ImuSamples,
     method: str = "pgd",
@@ -163,6 +196,7 @@ def estimate(
                         f"{', '.join(sorted(ESTIMATORS))}")
     if len(samples) < 2:
         raise DataError(samples.source, "need at least 2 IMU samples to estimate")
+    check_samples(samples)
     q0 = initial_orientation(samples) if q0 is None else np.asarray(q0, dtype=np.float64)
     if q0.shape != (4,) or not np.all(np.isfinite(q0)) or np.linalg.norm(q0) == 0:
         raise DataError("q0", f"initial orientation must be a finite (4,) quaternion, got {q0}")
@@ -204,50 +238,57 @@ def _run_integrate(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
 
 
 def _run_pgd(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions) -> EstimateResult:
-    """Projected gradient descent on the seed's cost (equal weights by default)."""
+    """Projected gradient descent on the seed's cost (equal weights by default).
+
+    ``iters``/``lr``/``tol`` map to :class:`core.optimizer.PGDConfig`'s ``iterations``,
+    ``learning_rate`` and ``tol``; ``extra`` may set any other ``PGDConfig`` field (e.g.
+    ``gravity_weight``).
+    """
     import dataclasses
 
     from core.optimizer import PGDConfig, PGDOptimizer
 
     names = {f.name for f in dataclasses.fields(PGDConfig)}
     changes: dict[str, Any] = {}
-    for key, value in (("iters", options.iters), ("lr", options.lr), ("tol", options.tol)):
+    for key, value in (("iterations", options.iters), ("learning_rate", options.lr),
+                       ("tol", options.tol)):
         if value is not None:
             changes[key] = value
     for key, value in options.extra.items():
         if key not in names:
-            raise DataError("options", f"unknown PGD option {key!r}; known: {sorted(names)}")
+            raise DataError("options", f"unknown PGD option {key!r}; known: "
+                            f"{', '.join(sorted(names))}")
         changes[key] = value
-    unknown = set(changes) - names
-    if unknown:
-        raise DataError("options", f"PGD has no option(s) {sorted(unknown)}")
-    config = dataclasses.replace(PGDConfig(), **changes)
-    opt = PGDOptimizer(samples, q0, config)
-    total = int(config.iters)
-    done = 0
-    while done < total and not opt.stopped:
-        step = min(int(getattr(config, "chunk", 10)), total - done)
-        n = opt.run(step)
-        done = opt.iterations
-        if options.progress is not None:
-            hist = opt.cost_history
-            options.progress(done, total, float(hist[-1]) if len(hist) else math.nan)
-        if n == 0:
-            break
-    if opt.diverged and not np.all(np.isfinite(opt.trajectory)):
-        raise EstimationError(f"{samples.source}: PGD diverged at learning rate {config.lr}")
-    hist = np.asarray(opt.cost_history, dtype=np.float64)
+    try:
+        config = PGDConfig(**changes)
+    except (TypeError, ValueError) as err:
+        raise DataError("options", f"invalid PGD settings: {err}") from None
+    total = int(config.iterations)
+    callback = None
+    if options.progress is not None:
+        report = options.progress
+
+        def callback(iteration: int, cost: float) -> None:
+            report(iteration, total, cost)
+
+    opt = PGDOptimizer(samples, q0, config, progress=callback)
+    opt.run()
+    records = opt.cost_history
+    hist = np.array([r.total for r in records], dtype=np.float64)
+    terms = {name: np.array([r.terms[name] for r in records], dtype=np.float64)
+             for name in (records[0].terms if records else {})}
     return EstimateResult(
         method="pgd",
         ts=np.asarray(samples.ts),
-        quat=np.asarray(opt.trajectory, dtype=np.float64),
-        iterations=int(opt.iterations),
+        quat=opt.trajectory,
+        iterations=int(opt.iteration),
         final_cost=float(hist[-1]) if hist.size else math.nan,
         cost_history=hist,
-        term_history={k: np.asarray(v) for k, v in getattr(opt, "term_history", {}).items()},
+        term_history=terms,
         compile_seconds=float(opt.compile_seconds),
         optimize_seconds=float(opt.optimize_seconds),
-        info={"config": dataclasses.asdict(config), "diverged": bool(opt.diverged)},
+        info={"config": dataclasses.asdict(config), "status": opt.status,
+              "converged": bool(opt.converged), "diverged": bool(opt.diverged)},
     )
 
 

@@ -134,15 +134,13 @@ def test_estimate_passes_the_default_q0():
 
 def test_integrate_follows_noise_free_gyro():
     s, q_true = static_then_moving((5.0, -3.0, 0.0))
-    clean = ImuSamples(s.source, s.ts, np.vstack([np.zeros((150, 3)),
-                                                  np.asarray(s.gyro[150:])]), s.acc)
     # exact rates (no noise) reproduce the truth from the true q0
     rel = Q.multiply(Q.conjugate(q_true[:-1]), q_true[1:])
     exact = np.vstack([Q.to_rotvec(rel) / np.diff(s.ts)[:, None], np.zeros((1, 3))])
     clean = ImuSamples(s.source, s.ts, exact, s.acc)
     r = estimate(clean, "integrate", q0=q_true[0])
     assert r.quat.shape == (len(s), 4)
-    assert np.max(np.degrees(Q.angle_between(r.quat, q_true))) < 1e-6
+    assert np.max(np.degrees(Q.angle_between(r.quat, q_true))) < 1e-4  # arccos precision
 
 
 # ------------------------------------------------------------------- pgd on the synthetic rig
@@ -157,27 +155,50 @@ def rig_samples():
     return rig, samples
 
 
-def test_pgd_improves_tilt_over_integration(rig_samples):
+def with_gyro_bias(samples: ImuSamples, bias_rad_s: np.ndarray) -> ImuSamples:
+    return ImuSamples(samples.source, samples.ts, samples.gyro + bias_rad_s, samples.acc,
+                      samples.gyro_saturated, samples.static_end)
+
+
+def test_pgd_anchors_tilt_where_integration_drifts(rig_samples):
+    """An uncorrected gyro bias of ~1 deg/s makes integration's tilt drift; the gravity term
+    keeps PGD's tilt where it is without the bias."""
     rig, samples = rig_samples
+    biased = with_gyro_bias(samples, np.array([0.02, -0.02, 0.0]))
     calls = []
-    r = estimate(samples, "pgd", progress=lambda done, total, cost: calls.append((done, total)))
-    integ = estimate(samples, "integrate")
+    r = estimate(biased, "pgd", progress=lambda done, total, cost: calls.append((done, total)))
+    integ = estimate(biased, "integrate")
     m_pgd = evaluate_vicon(r.ts, r.quat, rig.vicon)
     m_int = evaluate_vicon(integ.ts, integ.quat, rig.vicon)
-    tilt_pgd = m_pgd.mae_deg["roll"] + m_pgd.mae_deg["pitch"]
-    tilt_int = m_int.mae_deg["roll"] + m_int.mae_deg["pitch"]
-    assert tilt_pgd < tilt_int
-    assert m_pgd.mae_deg["roll"] < 2.0 and m_pgd.mae_deg["pitch"] < 2.0
-    assert r.iterations > 0 and r.cost_history.shape[0] >= 2
+    assert m_int.mae_deg["roll"] > 2.0 and m_int.mae_deg["pitch"] > 2.0  # the bias matters
+    assert m_pgd.mae_deg["roll"] < 1.5 and m_pgd.mae_deg["pitch"] < 1.5
+    assert m_pgd.mae_deg["roll"] < 0.5 * m_int.mae_deg["roll"]
+    assert m_pgd.mae_deg["pitch"] < 0.5 * m_int.mae_deg["pitch"]
+    unbiased = evaluate_vicon(r.ts, estimate(samples, "pgd").quat, rig.vicon)
+    for ax in ("roll", "pitch"):
+        assert abs(m_pgd.mae_deg[ax] - unbiased.mae_deg[ax]) < 0.3
+    # bookkeeping of the result
+    assert r.iterations > 0 and r.cost_history.shape == (r.iterations + 1,)
     assert r.cost_history[-1] < r.cost_history[0]
     assert r.final_cost == pytest.approx(r.cost_history[-1])
-    assert calls and calls[-1][0] == r.iterations
-    assert r.seconds >= r.optimize_seconds > 0
+    assert set(r.term_history) == {"motion", "gravity"}
+    assert np.allclose(sum(r.term_history.values()), r.cost_history, rtol=1e-6)
+    assert calls and calls[-1] == (r.iterations, r.iterations)
+    assert r.seconds >= r.optimize_seconds > 0 and r.compile_seconds > 0
 
 
 def test_pgd_respects_iters_and_tol_zero(rig_samples):
     _, samples = rig_samples
     r = estimate(samples, "pgd", iters=7, tol=0.0)
-    assert r.iterations == 7
-    assert r.cost_history.shape[0] in (7, 8)  # with or without the initial cost
+    assert r.iterations == 7 and r.cost_history.shape == (8,)
     assert math.isfinite(r.final_cost)
+    loose = estimate(samples, "pgd", iters=500, tol=0.5)  # stops at the first small decrease
+    assert 0 < loose.iterations < 500 and loose.info["converged"]
+
+
+def test_pgd_bad_settings_are_data_errors(rig_samples):
+    _, samples = rig_samples
+    with pytest.raises(DataError):
+        estimate(samples, "pgd", lr=-1.0)
+    with pytest.raises(DataError, match="unknown PGD option"):
+        estimate(samples, "pgd", no_such_weight=3.0)
