@@ -137,7 +137,8 @@ class OptimizerWorker:
             if learning_rate is not None:
                 self.set_learning_rate(learning_rate)
             self._remaining = max(0, int(iterations))
-            self._publish_locked(target=self.snapshot.iteration + self._remaining,
+            start = self._opt.iteration if self._opt is not None else 0
+            self._publish_locked(target=start + self._remaining,
                                  status="running" if self._opt else "compiling",
                                  message="running" if self._opt else "compiling the optimiser")
             self._running = self._remaining > 0
@@ -171,9 +172,11 @@ class OptimizerWorker:
             if lr == self._config["learning_rate"]:
                 return
             self._config["learning_rate"] = lr
-            self._lr_changes.append((self.snapshot.iteration, lr))
+            it = self._opt.iteration if self._opt is not None else self.snapshot.iteration
+            self._lr_changes.append((it, lr))
             if self._opt is not None:
                 self._opt.set_learning_rate(lr)
+            self._publish_locked()
 
     @property
     def learning_rate(self) -> float:
@@ -283,36 +286,42 @@ class OptimizerWorker:
             self._after_chunk(opt, n)
 
     def _after_chunk(self, opt: Any, n: int) -> None:
-        history = tuple(opt.cost_history)
-        traj = np.array(opt.trajectory, dtype=np.float64)
+        try:
+            traj, history = opt.snapshot()
+            traj = np.asarray(traj, dtype=np.float64)
+        except Exception:  # non-finite state: keep the last published estimate
+            traj, history = None, tuple(opt.cost_history)
         with self._lock:
             if opt is not self._opt:  # reset meanwhile
                 return
-            it = int(record_get(history[-1], "iteration", default=self.snapshot.iteration + n)) \
-                if history else self.snapshot.iteration + n
+            it = int(record_get(history[-1], "iteration")) if history else 0
             self._remaining = max(0, self._remaining - n)
-            last_total = record_get(history[-1], "total", "cost", default=0.0) if history else 0.0
-            diverged = bool(getattr(opt, "diverged", False)) or not np.isfinite(traj).all() \
-                or not np.isfinite(float(last_total))
-            status_attr = str(getattr(opt, "status", "") or "")
+            last_total = float(record_get(history[-1], "total")) if history else 0.0
+            finite = traj is not None and bool(np.isfinite(traj).all())
+            diverged = bool(opt.diverged) or not finite or not np.isfinite(last_total)
             if diverged:
                 self._running = False
                 lr = self._config["learning_rate"]
+                why = str(opt.status) if opt.diverged else (
+                    f"diverged at iteration {it} (learning rate {lr:g}): the cost became NaN")
+                changes: dict[str, Any] = {}
+                if finite:  # core restored the last good iterate
+                    changes = {"trajectory": traj, "version": self.snapshot.version + 1}
                 self._publish_locked(
                     history=history, iteration=it, status="diverged",
-                    message=f"diverged at iteration {it} (learning rate {lr:g}): the cost rose "
-                            "or became NaN; the last good estimate is kept. Lower the learning "
-                            "rate and press Run, or Reset.",
+                    message=f"{why} The last good estimate is kept; lower the learning rate "
+                            "and press Run, or Reset.", **changes,
                 )
                 return
-            if status_attr == "converged":
+            if bool(getattr(opt, "converged", False)):
                 self._running = False
-                status, msg = "converged", f"converged after {it} iterations"
+                status, msg = "converged", str(opt.status)
             elif self._remaining == 0:
                 self._running = False
-                status, msg = "done", f"done: {it} iterations"
+                status, msg = "done", f"{it} iterations, cost {last_total:.6g}"
             elif self._running:
-                status, msg = "running", f"iteration {it} / {self.snapshot.target}"
+                status, msg = "running", (f"iteration {it} / {self.snapshot.target}, cost "
+                                          f"{last_total:.6g}")
             else:
                 status, msg = "paused", f"paused at iteration {it}"
             self._publish_locked(trajectory=traj, history=history, iteration=it,

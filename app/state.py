@@ -454,8 +454,12 @@ class AppState:
         return name, data, path
 
     # ------------------------------------------------------------------ shutdown
-    def close(self) -> None:
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the player and the workers and wait for their threads to end."""
         self.player.close()
-        for w in (self.optimizer, self.stitcher):
-            if w is not None:
-                w.close()
+        workers = [w for w in (self.optimizer, self.stitcher) if w is not None]
+        for w in workers:
+            w.close()
+        self.player.join(timeout)
+        for w in workers:
+            w.join(timeout)

@@ -126,7 +126,6 @@ class PlotsPanel:
                   data["vicon"][:, i] if data["vicon"] is not None else nan,
                   data["integration"][:, i]]
             # uPlot draws NaN as nothing; a missing VICON series simply stays empty.
-            self.rpy[axis].data = with_now_marker(t, ys, self.state.time)
             # Explicit y range: uPlot's auto-range does not skip NaN (VICON gaps).
             rng = y_range(ys)
             if self._ranges.get(axis) != rng:
@@ -134,6 +133,7 @@ class PlotsPanel:
                 self.rpy[axis].scales = {"x": {"time": False, "auto": True},
                                          "y": {"auto": False, "range": list(rng)},
                                          "now": {"auto": False, "range": [0.0, 1.0]}}
+            self.rpy[axis].data = with_now_marker(t, ys, self.state.time)
 
     def _draw_cost(self) -> None:
         hist = self.state.snapshot.history
