@@ -3,7 +3,8 @@
 Each frame is placed (with its estimated rotation) on a low-resolution equirectangular
 panorama and compared with the panorama accumulated before it, over their overlap. The frame
 is exposure-normalised by the least-squares gain ``g = <p, n> / <n, n>`` over the overlap
-(auto-exposure differs between frames; a gain is not an orientation error), and the frame's
+(auto-exposure differs between frames; a gain is not an orientation error; clipped values
+>= 250 are left out), and the frame's
 error is ``mean |p - g n|`` in grey levels (0-255, over RGB). ``overlap_error`` is the mean over
 frames weighted by overlap size. ``revisit_error`` compares each frame with the panorama built
 only from frames older than ``revisit_s`` seconds: consecutive frames agree even under slow
@@ -123,6 +124,10 @@ def overlap_error(camera_data: CameraData, orientations: FrameOrientations,
     )
 
 
+#: grey level from which a value counts as clipped (excluded from the gain fit and the error)
+_CLIPPED = 250.0
+
+
 def _paste(target: np.ndarray, parts: list) -> None:
     """Write warped frame parts where they are valid (the ``last`` blend)."""
     for bx, warped in parts:
@@ -148,6 +153,9 @@ class _Acc:
     def error(self) -> float:
         p = np.concatenate(self.p)
         q = np.concatenate(self.q)
+        keep = (p < _CLIPPED) & (q < _CLIPPED)  # clipped values do not follow a gain
+        if np.count_nonzero(keep) >= 0.1 * p.size:
+            p, q = p[keep], q[keep]
         qq = float(q @ q)
         g = float(p @ q) / qq if qq > 0 else 1.0
         return float(np.mean(np.abs(p - g * q)))

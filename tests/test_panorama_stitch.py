@@ -1,0 +1,226 @@
+"""Stitching quality against the synthetic world image, blends, the incremental API, rendering,
+per-frame orientation lookup and frame access."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from core import quaternion as Q
+from core.data import Camera, Trajectory
+from core.errors import DataError
+from core.panorama import (
+    AngularCamera,
+    Cylindrical,
+    Equirectangular,
+    PinholeCamera,
+    Stitcher,
+    frame_orientations,
+    iter_frames,
+    render_camera_frames,
+    render_view,
+    stitch,
+)
+from core.synthetic import load_world_image
+
+
+@pytest.fixture(scope="module")
+def world() -> np.ndarray:
+    return load_world_image()
+
+
+def _sweep(k: int = 120) -> np.ndarray:
+    """(k, 3, 3) a full yaw turn with pitch and roll excursions."""
+    yaw = np.linspace(-math.pi, math.pi, k, endpoint=False)
+    rpy = np.stack([0.1 * np.sin(3 * yaw), math.radians(25) * np.sin(2 * yaw), yaw], -1)
+    return Q.to_matrix(Q.from_euler_zyx(rpy))
+
+
+def _psnr(rgba: np.ndarray, ref: np.ndarray) -> float:
+    m = rgba[..., 3] == 255
+    err = np.mean((rgba[..., :3][m].astype(float) - ref[m].astype(float)) ** 2)
+    return 10 * math.log10(255.0**2 / err)
+
+
+@pytest.fixture(scope="module")
+def clean_frames(world):
+    R = _sweep()
+    return R, render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+
+
+@pytest.mark.parametrize("blend", ["last", "mean"])
+def test_true_rotations_reproduce_the_world(world, clean_frames, blend):
+    R, frames = clean_frames
+    s = Stitcher(Equirectangular(world.shape[1]), blend=blend)
+    for f, r in zip(frames, R, strict=True):
+        s.add(f, r)
+    img = s.image()
+    assert 0.3 < s.coverage < 0.6
+    good = _psnr(img, world)
+    assert good >= 38.0
+    # a rotation error of 3 degrees (yaw, as gyro drift gives) is clearly worse
+    s.reset()
+    assert s.coverage == 0.0 and s.frames_added == 0
+    err = Q.to_matrix(Q.from_rotvec(np.array([0.0, 0.0, math.radians(3.0)])))
+    for f, r in zip(frames, R, strict=True):
+        s.add(f, r @ err)
+    assert _psnr(s.image(), world) < good - 10.0
+
+
+def test_noisy_frames_still_above_30db(world):
+    R = _sweep(90)
+    frames = render_camera_frames(world, R, rng=3)  # default exposure jitter and noise
+    s = Stitcher(Equirectangular(world.shape[1]), blend="mean")
+    for f, r in zip(frames, R, strict=True):
+        s.add(f, r)
+    assert _psnr(s.image(), world) >= 30.0
+
+
+def test_angular_camera_round_trip(world):
+    cam = AngularCamera()
+    R = _sweep(90)
+    frames = render_camera_frames(world, R, camera=cam, noise_std=0.0, exposure_jitter=0.0)
+    s = Stitcher(Equirectangular(world.shape[1]), cam)
+    for f, r in zip(frames, R, strict=True):
+        s.add(f, r)
+    assert _psnr(s.image(), world) >= 38.0
+    # frames of one model stitched with the other model are misplaced
+    s2 = Stitcher(Equirectangular(world.shape[1]), PinholeCamera())
+    for f, r in zip(frames, R, strict=True):
+        s2.add(f, r)
+    assert _psnr(s2.image(), world) < _psnr(s.image(), world) - 5.0
+
+
+def test_cylindrical_matches_spherical_content(world, clean_frames):
+    R, frames = clean_frames
+    E, C = Equirectangular(1024), Cylindrical(1024, max_lat_deg=60)
+    se, sc = Stitcher(E), Stitcher(C)
+    for f, r in zip(frames, R, strict=True):
+        se.add(f, r)
+        sc.add(f, r)
+    # resample the spherical result at the cylindrical pixels' directions: the same image
+    col, row = E.to_pixel(C.directions(np.float64))
+    res = cv2.remap(se.image(), (col - 0.5).astype(np.float32), (row - 0.5).astype(np.float32),
+                    cv2.INTER_LINEAR)
+    cyl = sc.image()
+    both = (res[..., 3] == 255) & (cyl[..., 3] == 255)
+    assert both.mean() > 0.4
+    diff = np.abs(res[..., :3].astype(int) - cyl[..., :3])[both]
+    assert np.mean(diff) < 3.0
+    # the cylinder shows less of the sphere (no poles)
+    assert sc.coverage <= se.coverage + 1e-9
+
+
+def test_mean_blend_softens_exposure_seams(world):
+    R = _sweep(60)
+    frames = render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+    frames[::2] = np.clip(frames[::2].astype(int) * 1.3, 0, 255).astype(np.uint8)
+    out = {}
+    for blend in ("last", "mean"):
+        s = Stitcher(Equirectangular(1024), blend=blend)
+        for f, r in zip(frames, R, strict=True):
+            s.add(f, r)
+        img = s.image().astype(float)
+        m = img[..., 3] == 255
+        gx = np.abs(np.diff(img[..., :3], axis=1)).sum(-1)[m[:, 1:] & m[:, :-1]]
+        out[blend] = np.percentile(gx, 99.5)
+    assert out["mean"] < out["last"]
+
+
+def test_image_alpha_preview_and_input_checks():
+    s = Stitcher(Equirectangular(960))
+    frame = np.full((240, 320, 3), 90, np.uint8)
+    assert s.image().shape == (480, 960, 4) and not s.image()[..., 3].any()
+    s.add(frame, np.eye(3))
+    img = s.image()
+    assert set(np.unique(img[..., 3])) == {0, 255}
+    assert (img[img[..., 3] == 255][:, :3] == 90).all()
+    img[...] = 0  # image() is a copy
+    assert s.image()[..., 3].any()
+    p = s.preview(240)
+    assert p.shape == (120, 240, 4) and p.dtype == np.uint8
+    assert s.preview(5000).shape == (480, 960, 4)
+    sm = Stitcher(Equirectangular(960), blend="mean")
+    sm.add(frame, np.eye(3))
+    assert sm.preview(240).shape == (120, 240, 4)
+    assert abs(int(sm.image()[240, 480, 0]) - 90) <= 1
+    with pytest.raises(DataError):
+        s.add(np.zeros((240, 320), np.uint8), np.eye(3))
+    with pytest.raises(DataError):
+        s.add(frame, np.full((3, 3), np.nan))
+    with pytest.raises(ValueError):
+        Stitcher(blend="median")
+    # a non-contiguous frame is accepted
+    s.add(np.asfortranarray(frame), np.eye(3))
+
+
+def test_render_view_geometry_and_determinism(world):
+    # looking along world +x the centre pixel shows the world's centre column at the horizon
+    v = render_view(world, np.eye(3))
+    h, w = world.shape[:2]
+    centre = world[h // 2 - 1:h // 2 + 1, w // 2 - 1:w // 2 + 1].reshape(-1, 3).mean(0)
+    assert np.abs(v[119:121, 159:161].reshape(-1, 3).mean(0) - centre).max() < 12
+    R = _sweep(8)
+    a = render_camera_frames(world, R, rng=5)
+    b = render_camera_frames(world, R, rng=np.random.default_rng(5))
+    c = render_camera_frames(world, R, rng=6)
+    np.testing.assert_array_equal(a, b)
+    assert np.any(a != c)
+    clean = render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+    np.testing.assert_array_equal(clean[3], render_view(world, R[3]))
+    # exposure varies between frames, noise has about the requested size
+    ratio = a.reshape(8, -1).mean(1) / clean.reshape(8, -1).mean(1)
+    assert ratio.std() > 0.005
+    noise = render_camera_frames(world, R, noise_std=4.0, exposure_jitter=0.0).astype(float)
+    assert 3.0 < np.std(noise - clean) < 5.0
+    # course layout output through a transposed view
+    store = np.empty((240, 320, 3, 8), np.uint8)
+    render_camera_frames(world, R, rng=5, out=np.moveaxis(store, -1, 0))
+    np.testing.assert_array_equal(np.moveaxis(store, -1, 0), a)
+
+
+def test_frames_outside_the_trajectory_are_skipped_and_counted(world):
+    R = _sweep(40)
+    frames = render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+    cam_ts = 100.0 + np.arange(40) * 0.1
+    q = Q.from_matrix(R)
+    # the trajectory covers frames 5..34 only
+    traj = Trajectory(ts=cam_ts[5:35], quat=q[5:35])
+    ori = frame_orientations(cam_ts, traj.ts, traj.quat)
+    assert ori.n_used == 30 and ori.n_skipped == 10
+    assert not ori.used[:5].any() and not ori.used[35:].any()
+    np.testing.assert_allclose(ori.R[10], R[10], atol=1e-9)
+    s = Stitcher(Equirectangular(720))
+    rep = stitch(s, Camera("mem", cam_ts, frames), ori)
+    assert rep.frames_used == 30 and rep.frames_skipped == 10 and s.frames_added == 30
+    assert rep.coverage == pytest.approx(s.coverage) and rep.frames_per_second > 0
+    # a time offset moves the window
+    ori2 = frame_orientations(cam_ts, traj.ts, traj.quat, time_offset=1.0)
+    assert ori2.n_used == 25 and ori2.used[0] and not ori2.used[25]
+
+
+def test_slerp_between_trajectory_samples():
+    ts = np.array([0.0, 1.0])
+    q = Q.from_euler_zyx(np.array([[0, 0, 0], [0, 0, math.radians(40)]]))
+    ori = frame_orientations(np.array([0.25]), ts, q)
+    yaw = math.degrees(math.atan2(ori.R[0, 1, 0], ori.R[0, 0, 0]))
+    assert yaw == pytest.approx(10.0)
+
+
+def test_iter_frames_course_layout_is_exact_and_blocked():
+    rng = np.random.default_rng(0)
+    store = rng.integers(0, 255, (24, 32, 3, 150), dtype=np.uint8)
+    view = np.moveaxis(store, -1, 0)
+    idx = np.array([0, 3, 63, 64, 65, 100, 149])
+    got = list(iter_frames(view, idx, block=64))
+    assert [k for k, _ in got] == list(idx)
+    for k, f in got:
+        assert f.flags.c_contiguous
+        np.testing.assert_array_equal(f, view[k])
+    # a (K, H, W, 3) contiguous stack yields views without copies
+    stack = np.ascontiguousarray(view)
+    k, f = next(iter_frames(stack))
+    assert np.shares_memory(f, stack)
