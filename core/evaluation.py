@@ -111,6 +111,10 @@ def match_vicon(
         raise DataError(vicon.source, f"expected rots (M, 3, 3) matching ts (M,), got "
                         f"{rots.shape} and {vts.shape}")
     finite = np.isfinite(vts) & np.isfinite(rots).all(axis=(1, 2))
+    with np.errstate(all="ignore"):  # frames that are not rotations are skipped like NaN ones
+        rr = np.where(finite[:, None, None], rots, np.eye(3))
+        ortho = np.abs(np.einsum("mji,mjk->mik", rr, rr) - np.eye(3)).max(axis=(1, 2), initial=0)
+        finite &= (ortho <= 1e-3) & (np.linalg.det(rr) > 0)
     inside = finite & (vts >= ts[0]) & (vts <= ts[-1])
     if not np.any(inside):
         raise DataError(

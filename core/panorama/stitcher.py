@@ -190,6 +190,9 @@ class Stitcher:
                             f"{frame.shape} {frame.dtype}")
         if np.shape(R) != (3, 3) or not np.all(np.isfinite(R)):
             raise DataError("rotation", f"expected a finite (3, 3) matrix, got {np.shape(R)}")
+        Rf = np.asarray(R, dtype=np.float64)
+        if np.abs(Rf.T @ Rf - np.eye(3)).max() > 1e-3 or np.linalg.det(Rf) <= 0:
+            raise DataError("rotation", "not a rotation matrix (R^T R != I or det R <= 0)")
         if not frame.flags.c_contiguous:
             frame = np.ascontiguousarray(frame)  # one frame, never the whole stack
         return frame
