@@ -27,10 +27,12 @@ Notes on conventions (each is checked by ``tests/test_baselines.py`` on a known 
   median step ``Ts`` with the gyro rescaled by ``tau_t / Ts`` so the integrated angle of each
   step is the true one (without this, offline VQF loses about 1 degree of roll on the course
   sets). The ahrs filters and Fusion get the true per-sample step.
-* ahrs filters use ``gyr[t]`` to go from sample ``t-1`` to ``t``; the adapters feed the loop
-  themselves with the project's motion model (``w_t`` from ``t`` to ``t+1``) and start from the
-  same initial orientation as the project's estimators (tilt from the static start), except
-  VQF and Fusion, which initialise themselves from the first accelerometer samples.
+* Every library is fed in its own timing: sample ``t`` (gyro and accelerometer) drives the
+  update into sample ``t`` (ahrs: ``updateIMU(q_{t-1}, gyr[t], acc[t], dt)``). Feeding
+  ``gyr[t-1]`` instead lags the estimate by one sample and costs up to 1 degree of inclination
+  on BROAD's fast trials. The ahrs loops start from the same initial orientation as the
+  project's estimators (tilt from the static start); VQF and Fusion initialise themselves from
+  the first accelerometer samples.
 
 Gains: each library's documented defaults (VQF: its published defaults, tuned by its authors
 on BROAD; Madgwick beta 0.033 (``ahrs`` default, 6-D); Mahony k_P 1, k_I 0.3; EKF spectral
@@ -114,12 +116,12 @@ def _c(a: np.ndarray) -> np.ndarray:
 
 
 def _vqf_gyro(samples: ImuSamples, ts_fixed: float) -> np.ndarray:
-    """Gyro rescaled so that VQF's fixed-step integration ``w Ts`` equals the true step's
-    ``w_t tau_t`` (the sample ``t`` drives ``t -> t+1`` in the project's motion model; VQF
-    applies sample ``t`` on its way into ``t``, so the rates are shifted by one)."""
-    tau = _steps(samples)
-    w = np.asarray(samples.gyro, dtype=np.float64) * (tau / ts_fixed)[:, None]
-    return _c(np.concatenate([w[:1] * 0.0, w[:-1]]))
+    """Gyro rescaled so that VQF's fixed-step integration ``w_t Ts`` into sample ``t`` equals
+    the true step's ``w_t (ts[t] - ts[t-1])`` (VQF's own timing: sample ``t`` drives the step
+    into ``t``)."""
+    dt = np.diff(np.asarray(samples.ts, dtype=np.float64))
+    tau = np.concatenate([dt[:1], dt]) if dt.size else np.array([ts_fixed])
+    return _c(np.asarray(samples.gyro, dtype=np.float64) * (tau / ts_fixed)[:, None])
 
 
 def vqf_offline(samples: ImuSamples, q0: np.ndarray | None = None) -> np.ndarray:
@@ -149,7 +151,7 @@ def _ahrs_loop(update: Callable[[np.ndarray, np.ndarray, np.ndarray, float], np.
     gyro = np.asarray(samples.gyro, dtype=np.float64)
     acc = np.asarray(samples.acc, dtype=np.float64)
     for t in range(n - 1):
-        q = update(q, gyro[t], acc[t + 1], float(dt[t]))
+        q = update(q, gyro[t + 1], acc[t + 1], float(dt[t]))
         out[t + 1] = q
     return quat.normalize(out)
 
@@ -208,7 +210,7 @@ def fusion(samples: ImuSamples, q0: np.ndarray | None = None, gain: float = 0.5,
     for t in range(n):
         # 1.3.3: update_no_magnetometer(gyro deg/s, acc g) uses the stored sample period
         f.set_sample_period(float(dt[t - 1] if t else dt[0]))
-        f.update_no_magnetometer(gyro[t - 1] if t else np.zeros(3), acc[t])
+        f.update_no_magnetometer(gyro[t], acc[t])
         out[t] = np.asarray(f.get_quaternion(), dtype=np.float64)
     return quat.normalize(out)
 

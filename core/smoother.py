@@ -13,7 +13,8 @@ State per sample ``t`` (``T`` samples), a block of ``n = 9`` tangent-space unkno
 Residuals (each whitened by its standard deviation, so the weights are *noise densities* and
 one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
 
-* motion (gyro), per step ``t -> t+1`` with ``tau_t = ts[t+1] - ts[t]``::
+* motion (gyro), per step ``t -> t+1`` with ``tau_t = ts[t+1] - ts[t]`` and the step's rate
+  ``w_t = (gyro(t) + gyro(t+1)) / 2`` read ``gyro_delay`` later (``gyro_timing``)::
 
       r_m = Log( Exp(tau_t (w_t - bg_t))^T R_t^T R_{t+1} ),     std = gyro_noise * sqrt(tau_t)
 
@@ -92,7 +93,19 @@ class SmootherParams:
             static-start mean), rad/s. Default 0.003.
         huber_k: Huber threshold of the velocity residual, in standard deviations. Default 3.
         saturated_weight: factor on the motion-residual information of steps where a gyro
-            channel is saturated or stuck (the measured rate is wrong there). Default 1e-4.
+            channel is saturated or stuck (the measured rate is wrong there). Default 1e-2.
+        fill_saturated: replace the gyro reading of saturated / stuck samples by the rate
+            interpolated linearly (in time) between the valid samples around the run, so the
+            weak motion residual there pulls towards a plausible bridge. Default True.
+        gyro_timing: which rate drives the step ``t -> t+1``: ``"end"`` the sample at ``t+1``
+            (the convention of VQF, Madgwick, Mahony and Fusion: a sample drives the update
+            into its own time stamp), ``"mid"`` the mean of both (trapezoid), ``"start"`` the
+            sample at ``t`` (the seed's motion model). Default ``"mid"``.
+        gyro_delay: s, how much the gyro signal lags the motion (the group delay of the IMU's
+            internal low-pass filter); the rates are read at ``ts + gyro_delay`` (linear
+            interpolation). Default 0.0035: chosen on the shared data, where it is worth
+            0.4-0.8 deg of inclination on BROAD's fast trials (286 Hz) and changes roll/pitch
+            on the course sets (100 Hz) by < 0.01 deg.
         yaw_prior_std: std of the heading gauge prior on the first sample, rad. Default 1e-3.
         max_iterations: Gauss-Newton iterations at most. Default 10.
         tol: stop when the relative cost decrease of an iteration is below this. Default 1e-6.
@@ -105,7 +118,10 @@ class SmootherParams:
     gyro_bias_walk: float = 1e-4
     gyro_bias_std: float = 0.003
     huber_k: float = 3.0
-    saturated_weight: float = 1e-4
+    saturated_weight: float = 1e-2
+    fill_saturated: bool = True
+    gyro_timing: str = "mid"
+    gyro_delay: float = 0.0035
     yaw_prior_std: float = 1e-3
     max_iterations: int = 10
     tol: float = 1e-6
@@ -118,6 +134,11 @@ class SmootherParams:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise DataError("smoother parameters", f"{name} must be > 0, got {value}")
+        if self.gyro_timing not in ("start", "mid", "end"):
+            raise DataError("smoother parameters", "gyro_timing must be 'start', 'mid' or "
+                            f"'end', got {self.gyro_timing!r}")
+        if not (np.isfinite(self.gyro_delay) and abs(self.gyro_delay) < 1.0):
+            raise DataError("smoother parameters", "gyro_delay must be finite, |d| < 1 s")
         if self.max_iterations < 0:
             raise DataError("smoother parameters", "max_iterations must be >= 0")
 
@@ -220,17 +241,27 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _P
     T = ts.shape[0]
     tau_r = np.maximum(tau, 1e-6)
     w_motion = 1.0 / (p.gyro_noise**2 * tau_r)
+    gyro = np.asarray(samples.gyro, dtype=np.float64)
     if samples.gyro_saturated is not None:
         sat = np.asarray(samples.gyro_saturated, dtype=bool).any(axis=-1)
         bad = sat[:-1] | sat[1:]
         w_motion = np.where(bad, w_motion * p.saturated_weight, w_motion)
+        if p.fill_saturated and sat.any() and not sat.all():
+            # the reading is wrong there: bridge with the rate interpolated from the edges
+            gyro = gyro.copy()
+            for k in range(3):
+                gyro[sat, k] = np.interp(ts[sat], ts[~sat], gyro[~sat, k])
+    if p.gyro_delay != 0.0:
+        # the gyro signal lags the motion by gyro_delay: read it at ts + gyro_delay
+        gyro = np.stack([np.interp(ts + p.gyro_delay, ts, gyro[:, k]) for k in range(3)], -1)
     tau_node = np.empty(T)
     tau_node[:-1] = tau
     tau_node[-1] = tau[-1]
     w_vprior = tau_node / (p.velocity_time * p.velocity_std**2)
     return _Problem(
         tau=tau,
-        gyro=np.asarray(samples.gyro[:-1], dtype=np.float64),
+        gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
+              "end": gyro[1:]}[p.gyro_timing],  # (T-1, 3) rate of each step
         acc=np.asarray(samples.acc[:-1], dtype=np.float64),
         w_motion=w_motion,
         w_vel=1.0 / (p.acc_noise**2 * tau_r),

@@ -1,0 +1,222 @@
+"""Tests of core.smoother: the Gauss-Newton smoother (synthetic data; shared-data targets slow)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core import quaternion as quat
+from core.data import ImuSamples
+from core.errors import DataError
+from core.initial import initial_orientation
+from core.smoother import (
+    BLOCK,
+    Smoother,
+    SmootherParams,
+    SmootherState,
+    _build_problem,
+    _cost,
+    _normal_equations,
+    _retract,
+    integrate_gyro,
+    smooth,
+    solve_block_tridiagonal,
+    to_banded,
+)
+from core.smoother_synthetic import make_motion, tilt_error_deg
+
+
+def _random_block_tridiagonal(rng: np.random.Generator, T: int, n: int):
+    D = rng.normal(size=(T, n, n))
+    D = D @ np.swapaxes(D, 1, 2) + 3 * n * np.eye(n)
+    O = rng.normal(size=(T - 1, n, n))
+    H = np.zeros((T * n, T * n))
+    for t in range(T):
+        H[t * n:(t + 1) * n, t * n:(t + 1) * n] = D[t]
+    for t in range(T - 1):
+        H[(t + 1) * n:(t + 2) * n, t * n:(t + 1) * n] = O[t]
+        H[t * n:(t + 1) * n, (t + 1) * n:(t + 2) * n] = O[t].T
+    return D, O, H
+
+
+def test_banded_solve_matches_dense_solve() -> None:
+    rng = np.random.default_rng(0)
+    D, O, H = _random_block_tridiagonal(rng, T=7, n=BLOCK)
+    g = rng.normal(size=(7, BLOCK))
+    x = solve_block_tridiagonal(D, O, g)
+    np.testing.assert_allclose(x.reshape(-1), np.linalg.solve(H, g.reshape(-1)), rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_banded_storage_is_linear_in_T() -> None:
+    """Structure, not timing: the matrix is stored as (2n, T n) bands (LAPACK lower form)."""
+    rng = np.random.default_rng(1)
+    for T in (3, 30):
+        D, O, H = _random_block_tridiagonal(rng, T=T, n=4)
+        ab = to_banded(D, O)
+        assert ab.shape == (8, 4 * T)
+        for d in range(8):
+            np.testing.assert_allclose(ab[d, : 4 * T - d], np.diagonal(H, offset=-d))
+
+
+def _small_problem(T: int = 6, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    ts = np.cumsum(rng.uniform(0.008, 0.012, T))
+    samples = ImuSamples("x", ts, rng.normal(0, 1, (T, 3)), rng.normal(0, 1, (T, 3)))
+    p = SmootherParams(huber_k=1e9, gyro_delay=0.0)
+    q0 = quat.normalize(rng.normal(size=4))
+    st = SmootherState(quat.normalize(rng.normal(size=(T, 4))), rng.normal(size=(T, 3)),
+                       rng.normal(0, 0.1, (T, 3)))
+    return _build_problem(samples, q0, p), st, p
+
+
+def test_gradient_matches_finite_differences() -> None:
+    pb, st, p = _small_problem()
+    _, _, g = _normal_equations(pb, st, p)
+    T = st.quat.shape[0]
+    num = np.zeros((T, BLOCK))
+    h = 1e-6
+    for t in range(T):
+        for k in range(BLOCK):
+            dx = np.zeros((T, BLOCK))
+            dx[t, k] = h
+            num[t, k] = (_cost(pb, _retract(st, dx, 1.0), p)
+                         - _cost(pb, _retract(st, -dx, 1.0), p)) / (2 * h)
+    np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-6 * np.abs(g).max())
+
+
+def test_gauss_newton_matrix_matches_hessian_at_zero_residual() -> None:
+    """With noise-free data at the truth the residuals vanish and J^T W J is the Hessian."""
+    m = make_motion(duration=0.05, rate_hz=100.0, seed=3, gyro_noise=0.0, acc_noise=0.0,
+                    static_seconds=0.0, amplitude=1.0)
+    s = m.samples
+    p = SmootherParams(gyro_timing="start", gyro_delay=0.0, velocity_std=1e6)
+    pb = _build_problem(s, m.truth[0], p)
+    T = len(s)
+    # true velocity: integrate the exact world acceleration used by the residual
+    v = np.zeros((T, 3))
+    a_w = quat.rotate(m.truth[:-1], s.acc[:-1])
+    v[1:] = np.cumsum(np.diff(s.ts)[:, None] * 9.80665 * (a_w - [0, 0, 1]), axis=0)
+    st = SmootherState(m.truth.copy(), v, np.zeros((T, 3)))
+    D, O, g = _normal_equations(pb, st, p)
+    H = np.zeros((T * BLOCK, T * BLOCK))
+    ab = to_banded(D, O)
+    for d in range(2 * BLOCK):
+        idx = np.arange(T * BLOCK - d)
+        H[idx + d, idx] = ab[d, : T * BLOCK - d]
+        H[idx, idx + d] = ab[d, : T * BLOCK - d]
+    h = 1e-5
+    num = np.zeros_like(H)
+    for j in range(T * BLOCK):
+        dx = np.zeros(T * BLOCK)
+        dx[j] = h
+        gp = _normal_equations(pb, _retract(st, dx.reshape(T, BLOCK), 1.0), p)[2]
+        gm = _normal_equations(pb, _retract(st, -dx.reshape(T, BLOCK), 1.0), p)[2]
+        num[:, j] = (gp - gm).reshape(-1) / (2 * h)
+    np.testing.assert_allclose(H, num, rtol=1e-4, atol=1e-4 * np.abs(H).max())
+
+
+def test_integrate_gyro_prefix_scan_matches_loop() -> None:
+    m = make_motion(duration=3.0, rate_hz=100.0, seed=2, jitter=0.4)
+    q = integrate_gyro(m.samples, m.truth[0])
+    ref = [m.truth[0]]
+    for t in range(len(m.samples) - 1):
+        tau = m.samples.ts[t + 1] - m.samples.ts[t]
+        ref.append(quat.multiply(ref[-1], quat.from_rotvec(tau * m.samples.gyro[t])))
+    assert np.degrees(quat.angle_between(q, np.array(ref))).max() < 1e-4
+
+
+def _pgd_tilt(samples: ImuSamples, truth: np.ndarray) -> float:
+    pytest.importorskip("core.optimizer", reason="core.optimizer (PGD) not available yet")
+    from core.estimators import estimate
+
+    res = estimate(samples, "pgd", q0=initial_orientation(samples))
+    return float(np.mean(tilt_error_deg(res.quat, truth)))
+
+
+def test_beats_integration_and_pgd_on_noisy_biased_motion() -> None:
+    m = make_motion(duration=40.0, rate_hz=100.0, seed=5, gyro_noise=0.02, acc_noise=0.02,
+                    gyro_bias=(0.01, -0.008, 0.006), jitter=0.4, amplitude=2.0)
+    q0 = initial_orientation(m.samples)
+    res = smooth(m.samples, q0)
+    e_s = float(np.mean(tilt_error_deg(res.quat, m.truth)))
+    e_i = float(np.mean(tilt_error_deg(integrate_gyro(m.samples, q0), m.truth)))
+    assert e_s < 0.5, e_s
+    assert e_s < 0.25 * e_i, (e_s, e_i)
+    assert res.iterations <= 10
+    assert res.cost_history[-1] < res.cost_history[0]
+    e_p = _pgd_tilt(m.samples, m.truth)
+    assert e_s < e_p, (e_s, e_p)
+
+
+def test_bias_state_recovers_constant_gyro_bias() -> None:
+    bias = np.array([0.02, -0.015, 0.01])
+    m = make_motion(duration=60.0, rate_hz=100.0, seed=7, gyro_noise=0.005, acc_noise=0.01,
+                    gyro_bias=tuple(bias), amplitude=2.0)
+    # noise model of this synthetic IMU (the defaults are inflated for real rigs)
+    res = smooth(m.samples, initial_orientation(m.samples), gyro_delay=0.0, gyro_noise=0.001,
+                 gyro_bias_std=0.1)
+    est = res.state.gyro_bias[m.samples.static_end:].mean(axis=0)
+    np.testing.assert_allclose(est, bias, atol=2e-3)
+    # and the bias does not leak into the tilt
+    assert np.mean(tilt_error_deg(res.quat, m.truth)) < 0.3
+
+
+def test_velocity_states_survive_linear_acceleration() -> None:
+    """Translation: per-sample gravity is off by degrees; the velocity states are not."""
+    m = make_motion(duration=40.0, rate_hz=100.0, seed=11, gyro_noise=0.01, acc_noise=0.01,
+                    translation=0.6, amplitude=1.5)
+    s = m.samples
+    naive = quat.rotate(m.truth, s.acc)  # world-frame specific force, should be e3
+    cos = np.clip(naive[:, 2] / np.linalg.norm(naive, axis=1), -1.0, 1.0)
+    per_sample_tilt = np.degrees(np.arccos(cos))[s.static_end:]
+    assert np.sqrt(np.mean(per_sample_tilt**2)) > 5.0  # strong linear accelerations
+    res = smooth(s, initial_orientation(s), gyro_delay=0.0)
+    e = tilt_error_deg(res.quat, m.truth)
+    assert np.sqrt(np.mean(e**2)) < 0.6, np.sqrt(np.mean(e**2))
+    assert np.abs(res.state.velocity).max() < 5.0
+
+
+def test_saturated_samples_are_down_weighted() -> None:
+    """Stuck gyro samples flagged as saturated must not drag the tilt."""
+    m = make_motion(duration=30.0, rate_hz=100.0, seed=4, gyro_noise=0.005, amplitude=2.5)
+    s = m.samples
+    gyro = s.gyro.copy()
+    sat = np.zeros((len(s), 3), bool)
+    for start in (800, 1600, 2400):
+        gyro[start:start + 60] = gyro[start]  # stuck reading for 0.6 s
+        sat[start:start + 60] = True
+    bad = dataclasses.replace(s, gyro=gyro, gyro_saturated=np.zeros_like(sat))
+    flagged = dataclasses.replace(s, gyro=gyro, gyro_saturated=sat)
+    q0 = initial_orientation(s)
+    e_bad = np.mean(tilt_error_deg(smooth(bad, q0).quat, m.truth))
+    e_flag = np.mean(tilt_error_deg(smooth(flagged, q0).quat, m.truth))
+    assert e_flag < 0.5 * e_bad, (e_flag, e_bad)
+
+
+def test_step_api_and_validation() -> None:
+    m = make_motion(duration=5.0, rate_hz=100.0, seed=1)
+    sm = Smoother(m.samples, initial_orientation(m.samples))
+    c0 = sm.cost_history[-1]
+    c1 = sm.step()
+    assert c1 <= c0 and sm.iterations == 1
+    assert sm.trajectory.shape == (len(m.samples), 4)
+    with pytest.raises(DataError):
+        SmootherParams(gyro_noise=-1.0).validate()
+    with pytest.raises(DataError):
+        SmootherParams(gyro_timing="later").validate()
+    one = dataclasses.replace(m.samples, ts=m.samples.ts[:1], gyro=m.samples.gyro[:1],
+                              acc=m.samples.acc[:1], gyro_saturated=None)
+    with pytest.raises(DataError):
+        Smoother(one, quat.identity())
+
+
+def test_one_setting_carries_across_rates() -> None:
+    """The same defaults work at 100 Hz and 286 Hz (weights are noise densities)."""
+    for rate in (100.0, 285.714):
+        m = make_motion(duration=20.0, rate_hz=rate, seed=9, gyro_noise=0.01 * np.sqrt(rate / 100),
+                        acc_noise=0.01, amplitude=1.5)
+        res = smooth(m.samples, initial_orientation(m.samples), gyro_delay=0.0)
+        assert np.mean(tilt_error_deg(res.quat, m.truth)) < 0.3, rate
