@@ -75,10 +75,10 @@ class Inputs:
 
 
 def _outputs(args: argparse.Namespace) -> list[Path]:
-    from core.plots import cost_plot_path
-
     outs = [p for p in (args.out, args.report, args.plot) if p is not None]
     if args.plot is not None:
+        from core.plots import cost_plot_path
+
         outs.append(cost_plot_path(args.plot))
     return outs
 
@@ -106,7 +106,7 @@ def _load(args: argparse.Namespace) -> Inputs:
     if args.synthetic:
         from core.synthetic import make_rig
 
-        rig = make_rig(seed=args.seed)
+        rig = make_rig(seed=args.seed, with_camera=False)
         samples, rep = calibrate(rig.raw_imu, calib if calib is not None else rig.calibration)
         vicon = rig.vicon if args.vicon is None else load_vicon(args.vicon)
         return Inputs(f"synthetic rig (seed {args.seed})", samples, vicon=vicon,
