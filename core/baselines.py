@@ -36,10 +36,9 @@ Notes on conventions (each is checked by ``tests/test_baselines.py`` on a known 
 
 Gains: each library's documented defaults (VQF: its published defaults, tuned by its authors
 on BROAD; Madgwick beta 0.033 (``ahrs`` default, 6-D); Mahony k_P 1, k_I 0.3; EKF spectral
-noises var_gyr 0.3^2, var_acc 0.5^2; Fusion gain 0.5, acceleration rejection 10 deg,
-recovery period 5 s). A small grid around each on the shared ECE276A sets and BROAD trials
-(see ``docs/benchmarks.md``) did not change the ranking, so the defaults are kept; they are
-never changed per set.
+noises var_gyr 0.3^2, var_acc 0.5^2; Fusion gain 0.5, recovery period 5 s). One change,
+chosen on the shared ECE276A sets: Fusion's acceleration rejection is 20 deg instead of its
+examples' 10 deg (see :func:`fusion`). Gains are never changed per set.
 
 The packages are an optional extra: ``pip install 'imu-panorama[baselines]'``.
 """
@@ -186,9 +185,11 @@ def ekf(samples: ImuSamples, q0: np.ndarray,
 
 
 def fusion(samples: ImuSamples, q0: np.ndarray | None = None, gain: float = 0.5,
-           acceleration_rejection: float = 10.0, recovery_seconds: float = 5.0) -> np.ndarray:
-    """x-io Fusion AHRS (imufusion), 6-D, ENU; gain, acceleration rejection (deg), recovery
-    trigger period (s) as in Fusion's examples. Gyro range: 2000 deg/s (no saturation)."""
+           acceleration_rejection: float = 20.0, recovery_seconds: float = 5.0) -> np.ndarray:
+    """x-io Fusion AHRS (imufusion), 6-D, ENU; gain 0.5 and recovery trigger period 5 s as in
+    Fusion's examples, acceleration rejection 20 deg (the examples' 10 deg rejects most of the
+    hand-held course recordings: 7.1/4.2 deg roll/pitch MAE on ECE276A 1-6 instead of
+    1.0/0.84). Gyro range: 2000 deg/s (no saturation)."""
     imufusion = _import("imufusion", "fusion")
     rate = 1.0 / _median_dt(samples)
     settings = imufusion.AhrsSettings()
@@ -223,7 +224,8 @@ BASELINES: dict[str, Baseline] = {
         Baseline("madgwick", "ahrs", "Madgwick 6-D (ahrs, beta 0.033)", madgwick),
         Baseline("mahony", "ahrs", "Mahony 6-D (ahrs, k_P 1, k_I 0.3)", mahony),
         Baseline("ekf", "ahrs", "quaternion EKF 6-D (ahrs, frame NED, default noises)", ekf),
-        Baseline("fusion", "imufusion", "x-io Fusion 6-D (imufusion, gain 0.5, ENU)", fusion),
+        Baseline("fusion", "imufusion", "x-io Fusion 6-D (imufusion, gain 0.5, rejection 20 deg)",
+                 fusion),
     )
 }
 
