@@ -77,3 +77,30 @@ def test_overlap_error_is_exposure_normalised(recording, truth_score):
     a = truth_score.overlap_error
     b = overlap_error(cam2, ori).overlap_error
     assert b < a + 1.5  # a 25 % gain change costs far less than 0.5 deg of misalignment
+
+
+@pytest.mark.slow
+def test_overlap_error_ranks_like_vicon_on_the_synthetic_rig():
+    """On the embedded rig, truth / PGD (seed cost) / plain integration are ordered by the
+    overlap score exactly as by their geodesic error against VICON at the frame times."""
+    from core.calibration import calibrate
+    from core.estimators import estimate
+    from core.synthetic import make_rig
+
+    rig = make_rig(seed=0)
+    cam = rig.camera
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    vq = Q.slerp(rig.vicon.ts, Q.from_matrix(rig.vicon.rots), cam.ts)
+    ok = np.all(np.isfinite(vq), axis=1)
+    trajs = {"truth": (rig.truth.ts, rig.truth.quat)}
+    for method in ("pgd", "integrate"):
+        res = estimate(samples, method)
+        trajs[method] = (res.ts, res.quat)
+    vicon_err, score = {}, {}
+    for name, (ts, q) in trajs.items():
+        qc = Q.slerp(ts, q, cam.ts)
+        vicon_err[name] = float(np.degrees(Q.angle_between(qc[ok], vq[ok])).mean())
+        score[name] = overlap_error(cam, frame_orientations(cam.ts, ts, q)).overlap_error
+    by_vicon = sorted(vicon_err, key=vicon_err.get)
+    assert by_vicon[0] == "truth"
+    assert sorted(score, key=score.get) == by_vicon, (vicon_err, score)

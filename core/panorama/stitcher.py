@@ -296,7 +296,7 @@ class Stitcher:
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A reusable contiguous float32 work array of ``shape`` (grown on demand): fresh
         large allocations per frame would cost page faults comparable to the work itself."""
-        n = int(np.prod(shape))
+        n = math.prod(shape)
         flat = self._buffers.get(name)
         if flat is None or flat.size < n:
             flat = np.empty(max(n, 1 << 16), dtype=np.float32)

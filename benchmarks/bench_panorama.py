@@ -1,0 +1,150 @@
+"""Panorama stitching benchmark: throughput, memory and quality on the synthetic rig.
+
+Prints, for 1920x960 panoramas from 320x240 frames (default 1700 frames, the synthetic rig's
+motion at 17 frames/s) and for both blends and both projections: stitch seconds, frames/s,
+peak memory beyond the loaded input, and the coverage-masked PSNR against the world image with
+the true rotations (noise-free frames, and frames with the default exposure jitter and noise).
+A plain vectorised numpy forward splat (nearest pixel) runs on the same frames as a reference,
+so the speed-up is a ratio measured under the same machine load (printed with ``uptime``).
+
+    PYTHONPATH=. python benchmarks/bench_panorama.py [--frames 1700] [--width 1920]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+
+import cv2
+import numpy as np
+
+from core import quaternion as Q
+from core.data import Camera
+from core.panorama import (
+    Cylindrical,
+    Equirectangular,
+    PinholeCamera,
+    Stitcher,
+    frame_orientations,
+    render_camera_frames,
+    stitch,
+)
+from core.synthetic import load_world_image, make_rig
+
+
+def _rss_mb(field: str) -> float:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return math.nan
+
+
+def _reset_peak() -> bool:
+    """Reset the kernel's peak-RSS counter (Linux); False if not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _psnr(rgba: np.ndarray, ref: np.ndarray) -> float:
+    m = rgba[..., 3] == 255
+    err = float(np.mean((rgba[..., :3][m].astype(np.float64) - ref[m]) ** 2))
+    return 10.0 * math.log10(255.0**2 / err) if err > 0 else math.inf
+
+
+def _ground_truth(world: np.ndarray, proj) -> np.ndarray:
+    """The world image sampled (bilinearly) at the projection's pixel directions."""
+    W = Equirectangular(world.shape[1], world.shape[0])
+    col, row = W.to_pixel(proj.directions(np.float64))
+    pad = np.concatenate([world[:, -2:], world, world[:, :2]], axis=1)
+    return cv2.remap(pad, (col - 0.5 + 2).astype(np.float32), (row - 0.5).astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+
+
+def splat_baseline(frames: np.ndarray, R: np.ndarray, width: int) -> float:
+    """Frames/s of a plain vectorised numpy forward splat (nearest panorama pixel)."""
+    h = width // 2
+    pano = np.zeros((h, width, 3), np.uint8)
+    rays = PinholeCamera(frames.shape[2], frames.shape[1]).rays().reshape(-1, 3)
+    rays = rays.astype(np.float32)
+    t = time.perf_counter()
+    for k in range(frames.shape[0]):
+        d = rays @ R[k].T.astype(np.float32)
+        lon = np.arctan2(d[:, 1], d[:, 0])
+        lat = np.arcsin(np.clip(d[:, 2], -1.0, 1.0))
+        c = ((0.5 - lon / (2 * np.pi)) * width).astype(np.int32) % width
+        r = np.clip(((0.5 - lat / np.pi) * h).astype(np.int32), 0, h - 1)
+        pano[r, c] = frames[k].reshape(-1, 3)
+    return frames.shape[0] / (time.perf_counter() - t)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=1700)
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--baseline-frames", type=int, default=400)
+    args = ap.parse_args()
+
+    print(f"load: {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} "
+          f"{os.getloadavg()[2]:.2f} on {os.cpu_count()} cores; cv2 threads "
+          f"{cv2.getNumThreads()}")
+    rate = 17.0
+    duration = args.frames / rate + 3.5
+    rig = make_rig(seed=0, with_camera=False, duration_s=duration)
+    cam_ts = rig.truth.ts[0] + 3.0 + np.arange(args.frames) / rate
+    ori = frame_orientations(cam_ts, rig.truth.ts, rig.truth.quat)
+    world = load_world_image()
+    t = time.perf_counter()
+    clean = render_camera_frames(world, ori.R, noise_std=0.0, exposure_jitter=0.0)
+    noisy_store = np.empty((*clean.shape[1:], args.frames), np.uint8)  # course layout
+    noisy = render_camera_frames(world, ori.R, rng=1, out=np.moveaxis(noisy_store, -1, 0))
+    print(f"rendered 2 x {args.frames} frames 320x240 in {time.perf_counter() - t:.1f} s "
+          f"(input {clean.nbytes / 2**20:.0f} MB per set)")
+
+    n_b = min(args.baseline_frames, args.frames)
+    base = splat_baseline(clean[:n_b], ori.R[:n_b], args.width)
+    print(f"numpy forward splat baseline: {base:.0f} frames/s ({n_b} frames)")
+
+    print(f"\n{'projection':12s} {'blend':5s} {'frames':>6s} {'stitch s':>8s} {'frames/s':>8s} "
+          f"{'x splat':>7s} {'peak MB':>7s} {'coverage':>8s} {'PSNR clean':>10s} "
+          f"{'PSNR noisy':>10s} {'fps course':>10s}")
+    for proj in (Equirectangular(args.width), Cylindrical(args.width)):
+        gt = _ground_truth(world, proj)
+        for blend in ("last", "mean"):
+            st = Stitcher(proj, blend=blend)
+            cam = Camera("bench", cam_ts, clean)
+            rss0 = _rss_mb("VmRSS")
+            peak_ok = _reset_peak()
+            rep = stitch(st, cam, ori)
+            peak = _rss_mb("VmHWM") - rss0 if peak_ok else math.nan
+            psnr_clean = _psnr(st.image(), gt)
+            st2 = Stitcher(proj, blend=blend)
+            rep2 = stitch(st2, Camera("bench", cam_ts, noisy), ori)
+            psnr_noisy = _psnr(st2.image(), gt)
+            print(f"{proj.name:12s} {blend:5s} {rep.frames_used:6d} {rep.stitch_seconds:8.2f} "
+                  f"{rep.frames_per_second:8.0f} {rep.frames_per_second / base:7.2f} "
+                  f"{peak:7.0f} {rep.coverage:8.3f} {psnr_clean:10.2f} {psnr_noisy:10.2f} "
+                  f"{rep2.frames_per_second:10.0f}")
+    # a rotation error of a few degrees lowers PSNR clearly
+    proj = Equirectangular(args.width)
+    gt = _ground_truth(world, proj)
+    err = Q.to_matrix(Q.from_rotvec(np.array([0.0, 0.0, math.radians(3.0)])))
+    st = Stitcher(proj)
+    for k in range(args.frames):
+        st.add(clean[k], ori.R[k] @ err)
+    print(f"\nPSNR with a 3 deg yaw error (spherical, last): {_psnr(st.image(), gt):.2f} dB")
+    print("'fps course' = frames read from the course's (H, W, 3, K) layout (block transposed)")
+    print(f"load at the end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
