@@ -11,7 +11,7 @@ targets on the course sets:
 Usage::
 
     PYTHONPATH=. python benchmarks/bench_accuracy.py [--data DIR] [--methods integrate,pgd]
-        [--synthetic-seeds 0,1] [--json out.json [--force]]
+        [--synthetic-seeds 0,1] [--broad [DIR]] [--json out.json [--force]]
 
 Exit status 0 when every checked target holds (or nothing could be checked), 1 otherwise.
 """
@@ -81,11 +81,46 @@ def means(rows: list[dict], methods: list[str]) -> dict[str, dict[str, float]]:
     return out
 
 
+def run_broad(root: Path, methods: list[str], tqdm) -> dict:
+    """Inclination RMSE (BROAD's official metric, 6-D: heading is not scored) per trial."""
+    from core.evaluation import broad_errors, broad_group_means, load_broad_groups
+    from core.io import load_broad
+
+    trials = sorted(root.glob("*.mat")) if root.is_dir() else []
+    if not trials:
+        print(f"BROAD trials not found under {root}; skipping them")
+        return {}
+    per: dict[str, dict[str, dict[str, float]]] = {m: {} for m in methods}
+    print(f"\nBROAD inclination RMSE [deg] (6-D: heading has no reference)\n{'trial':<40}"
+          + "".join(f"{m:>12}" for m in methods))
+    for path in tqdm(trials, desc="BROAD", unit="trial", leave=False):
+        trial = load_broad(path)
+        q0 = initial_orientation(trial.samples)
+        vals = []
+        for method in methods:
+            res = estimate(trial.samples, method, q0=q0)
+            per[method][path.stem] = broad_errors(res.quat, trial.ref_quat, trial.movement)
+            vals.append(per[method][path.stem]["inclination_rmse_deg"])
+        print(f"{path.stem:<40}" + "".join(f"{v:12.2f}" for v in vals))
+    out: dict = {"per_trial": per}
+    if (root / "trials.json").is_file():
+        groups = load_broad_groups(root / "trials.json")
+        out["groups"] = {m: broad_group_means(per[m], groups) for m in methods}
+        for g in ("all_trials", "undisturbed", "disturbed"):
+            row = [out["groups"][m].get(g, {}).get("inclination_rmse_deg", float("nan"))
+                   for m in methods]
+            print(f"{'mean ' + g:<40}" + "".join(f"{v:12.2f}" for v in row))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=default_data_dir())
     ap.add_argument("--methods", default="integrate,pgd")
     ap.add_argument("--synthetic-seeds", default="0")
+    ap.add_argument("--broad", type=Path, nargs="?", const=default_data_dir().parent / "broad",
+                    default=None, help="also score the BROAD trials in DIR (default: the "
+                    "shared ones): 6-D inclination RMSE per trial and group means")
     ap.add_argument("--json", type=Path, help="also write the rows and means as JSON")
     ap.add_argument("--force", action="store_true", help="overwrite --json")
     args = ap.parse_args(argv)
@@ -139,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  [{'PASS' if ok else 'FAIL'}] {text}")
             status |= 0 if ok else 1
         result["checks"] = {t: ok for t, ok in checks}
+    if args.broad is not None:
+        result["broad"] = run_broad(args.broad, methods, tqdm)
     if args.json is not None:
         atomic_write_bytes(args.json, json.dumps(result, indent=2).encode(), force=args.force)
     return status
