@@ -193,7 +193,7 @@ def half_angle_over_norm(w: Array, n2: Array) -> Array:
     aw = jnp.abs(w)
     n = jnp.sqrt(n2)
     lo = n2 <= w * w  # |v| <= |w|: atan(|v| / |w|) directly
-    tiny = jnp.asarray(1e-30, dtype=n.dtype)
+    tiny = jnp.asarray(1e-12, dtype=n.dtype)  # |v| floor (only reached near q = -1)
     r = jnp.where(lo, n, aw) / jnp.maximum(jnp.where(lo, aw, n), tiny)
     poly = _atan_over_x(r * r)
     t = r * poly  # atan(r), r in [0, 1]

@@ -13,8 +13,8 @@ holds the cost of the estimate after ``k`` updates (record 0 = the initial estim
 last record is always the cost of :attr:`PGDOptimizer.trajectory`.
 
 Divergence: if a cost is NaN/inf or exceeds ``divergence_factor`` times the best cost seen, the
-run stops, the estimate of the last good iteration is restored (re-running that part of the
-chunk) and :attr:`PGDOptimizer.status` says so.
+run stops, the best (finite) estimate so far is restored by re-running its chunk up to it (the
+compiled chunk is deterministic) and :attr:`PGDOptimizer.status` says so.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class PGDConfig:
         gradient: ``"analytic"`` (closed form, fast, default) or ``"autodiff"`` (JAX
             reverse mode, the reference).
         divergence_factor: a cost above this multiple of the best cost so far counts as
-            divergence (default 10).
+            divergence (default 2; at stable step sizes the seed cost decreases monotonically).
         dtype: device dtype, ``"float32"`` (default) or ``"float64"`` (needs
             ``jax_enable_x64``).
     """
@@ -67,7 +67,7 @@ class PGDConfig:
     motion_weight: float = 1.0
     gravity_weight: float = 1.0
     gradient: Literal["analytic", "autodiff"] = "analytic"
-    divergence_factor: float = 10.0
+    divergence_factor: float = 2.0
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
@@ -170,7 +170,9 @@ class PGDOptimizer:
         self._state = jnp.asarray(pack(init), dtype=dtype)  # padded (4, N+1)
         self._records: list[CostRecord] = []
         self._lr = float(self.config.learning_rate)
-        self._best = math.inf
+        self._best = math.inf  # lowest total cost so far, its iteration, and the chunk start
+        self._best_iter = 0  # (state, iteration, learning rate) it is reproduced from
+        self._best_anchor: tuple[Any, int, float] = (self._state, 0, self._lr)
         self._compiled: Any = None
         self.trace_count = 0
         self.compile_seconds = 0.0
@@ -222,6 +224,7 @@ class PGDOptimizer:
             with self._lock:
                 self._records.append(self._record(0, vals, self._lr))
                 self._best = self._records[0].total
+                self._best_iter, self._best_anchor = 0, (self._state, 0, self._lr)
                 self.status = "ready"
 
     def _record(self, iteration: int, vals: np.ndarray, lr: float) -> CostRecord:
@@ -241,10 +244,12 @@ class PGDOptimizer:
     # stepping
 
     def step_chunk(self, n: int | None = None) -> int:
-        """Run one fused call of ``min(n, chunk)`` iterations; returns iterations kept.
+        """Run one fused call of ``min(n, chunk)`` iterations; returns the number run.
 
-        Updates the cost history, the convergence / divergence flags and the status. Returns 0
-        (and changes nothing) if ``n == 0``.
+        Updates the cost history, the convergence / divergence flags and the status. On
+        divergence the best estimate so far is restored and the records after it dropped (so
+        the last record is always the current estimate's cost). Returns 0 (and changes
+        nothing) if ``n == 0``.
         """
         self.compile()
         k = self.config.chunk if n is None else max(0, min(int(n), self.config.chunk))
@@ -262,47 +267,59 @@ class PGDOptimizer:
         best = np.minimum.accumulate(np.concatenate([[self._best], totals]))[:-1]
         with np.errstate(invalid="ignore"):
             bad = ~np.isfinite(totals) | (totals > self.config.divergence_factor * best)
+        msg = None
         if np.any(bad):
-            j = int(np.argmax(bad))  # updates before the first bad one are kept
+            # Restore the best estimate seen so far (re-run its chunk up to it: deterministic).
+            j = int(np.argmax(bad))
             value = totals[j]
-            if j > 0:
-                Qn, hist = self._call(Q0, lr, j)
+            good = totals[:j]
+            if good.size and np.min(good) <= self._best:
+                b = start + 1 + int(np.argmin(good))
+                anchor = (Q0, start, lr)
             else:
-                Qn = Q0
-            msg = (f"diverged at iteration {start + j + 1}: cost {value:.6g} (best "
-                   f"{best[j]:.6g}) at learning rate {lr:g}; kept the estimate of iteration "
-                   f"{start + j}. Lower the learning rate.")
-            keep = j
+                b, anchor = self._best_iter, self._best_anchor
+            Qa, ia, lra = anchor
+            Qn = self._call(Qa, lra, b - ia)[0] if b > ia else Qa
+            kept = [self._record(start + i, hist[i], lr) for i in range(1, b - start + 1)]
+            msg = (f"diverged at iteration {start + j + 1}: cost {value:.6g} > "
+                   f"{self.config.divergence_factor:g} x best {best[j]:.6g} at learning rate "
+                   f"{lr:g}; restored the best estimate (iteration {b}). Lower the learning "
+                   f"rate.")
+            with self._lock:
+                self._state = Qn
+                del self._records[b + 1 :]  # records[i].iteration == i
+                self._records.extend(kept)
+                self.diverged, self.converged, self.status = True, False, msg
+                it = self._records[-1].iteration
         else:
-            keep, msg = k, None
-        new = [self._record(start + i, hist[i], lr) for i in range(1, keep + 1)]
-        converged = False
-        if self.config.tol > 0:
-            last = prev_total
-            for r in new:
-                dec = (last - r.total) / last if last > 0 else 0.0
-                if 0 <= dec < self.config.tol:
-                    converged = True
-                    break
-                last = r.total
-        with self._lock:
-            self._state = Qn
-            self._records.extend(new)
-            if new:
-                self._best = min(self._best, min(r.total for r in new))
-            self.diverged = msg is not None
-            self.converged = converged
-            it = self._records[-1].iteration
-            if msg is not None:
-                self.status = msg
-            elif converged:
-                self.status = (f"converged at iteration {it} (relative decrease < "
-                               f"{self.config.tol:g})")
-            else:
-                self.status = f"iteration {it}, cost {self._records[-1].total:.6g}"
+            new = [self._record(start + i, hist[i], lr) for i in range(1, k + 1)]
+            converged = False
+            if self.config.tol > 0:
+                last = prev_total
+                for r in new:
+                    dec = (last - r.total) / last if last > 0 else 0.0
+                    if 0 <= dec < self.config.tol:
+                        converged = True
+                        break
+                    last = r.total
+            i_best = int(np.argmin(totals))
+            if totals[i_best] < self._best:
+                self._best, self._best_iter = float(totals[i_best]), start + 1 + i_best
+                self._best_anchor = (Q0, start, lr)
+            with self._lock:
+                self._state = Qn
+                self._records.extend(new)
+                self.diverged = False
+                self.converged = converged
+                it = self._records[-1].iteration
+                if converged:
+                    self.status = (f"converged at iteration {it} (relative decrease < "
+                                   f"{self.config.tol:g})")
+                else:
+                    self.status = f"iteration {it}, cost {self._records[-1].total:.6g}"
         if self.progress is not None:
             self.progress(it, self._records[-1].total)
-        return keep
+        return k
 
     def run(self, n: int | None = None) -> None:
         """Run ``n`` iterations (default ``config.iterations``) in fused chunks.
@@ -365,14 +382,18 @@ class PGDOptimizer:
         first)."""
         with self._lock:
             Q = self._state
-        q = np.asarray(unpack(np.asarray(Q)), dtype=np.float64)
-        if not np.all(np.isfinite(q)):
-            raise EstimationError("PGD estimate is not finite")
-        return quat.normalize(q)
+        return self._to_numpy(Q)
 
     def snapshot(self) -> tuple[np.ndarray, tuple[CostRecord, ...]]:
         """Consistent (trajectory, cost_history) pair: the last record is the trajectory's cost."""
         with self._lock:
             Q, records = self._state, tuple(self._records)
-        q = quat.normalize(np.asarray(unpack(np.asarray(Q)), dtype=np.float64))
-        return q, records
+        return self._to_numpy(Q), records
+
+    @staticmethod
+    def _to_numpy(Q: Any) -> np.ndarray:
+        # Not renormalised: every update normalises (float32: |q| = 1 to ~1e-7).
+        q = np.ascontiguousarray(unpack(np.asarray(Q)), dtype=np.float64)
+        if not np.all(np.isfinite(q)):
+            raise EstimationError("PGD estimate is not finite")
+        return q

@@ -118,17 +118,25 @@ def log(q: Array) -> Array:
     w, v = q[..., 0], q[..., 1:]
     n2 = xp.sum(v * v, axis=-1)
     small = n2 < _SMALL2
+    series = small & (w > 0)  # near the identity: atan2(|v|, w) / |v| ~ 1/w - |v|^2 / (3 w^3)
     n = xp.sqrt(xp.where(small, 1.0, n2))
-    # atan2(|v|, w) / |v|; series for small |v| (w > 0 there for any rotation near identity).
-    w_safe = xp.where(small & (w != 0), w, 1.0)
+    w_safe = xp.where(series, w, 1.0)
     ratio = xp.where(small, 1.0 / w_safe - n2 / (3.0 * w_safe**3), xp.atan2(n, w) / n)
+    # Near -1 (a full turn, w < 0, |v| -> 0) the ratio ~ pi / |v| is large but exact; at v = 0
+    # exactly the axis is undefined and x is used, so that exp(log q) = q still holds.
+    flip = small & (w <= 0)
+    nz = flip & (n2 > 0)
+    n_f = xp.sqrt(xp.where(nz, n2, 1.0))
+    ratio = xp.where(flip, xp.atan2(n_f, xp.where(nz, w, -1.0)) / n_f, ratio)
     norm2 = w * w + n2
+    axis = xp.asarray([1.0, 0.0, 0.0], dtype=v.dtype)
+    vec = xp.where((flip & ~nz)[..., None], xp.pi * axis, ratio[..., None] * v)
     scalar = 0.5 * xp.log(xp.where(norm2 > 0, norm2, 1.0))
-    return xp.concat([scalar[..., None], ratio[..., None] * v], axis=-1)
+    return xp.concat([scalar[..., None], vec], axis=-1)
 
 
 def from_rotvec(phi: Array) -> Array:
-    """Unit quaternion of the rotation vector ``phi`` (radians, ``(..., 3)``): ``exp((0, phi/2))``."""
+    """Unit quaternion of the rotation vector ``phi`` (radians, ``(..., 3)``): exp((0, phi/2))."""
     phi = _as_array(phi)
     xp = xp_of(phi)
     zeros = xp.zeros_like(phi[..., :1])
