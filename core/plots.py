@@ -75,7 +75,8 @@ def plot_rpy(
     """Three stacked subplots: roll, pitch, yaw in degrees against seconds since ``t0``.
 
     ``t0`` defaults to the first time of the first series. ``spans`` (absolute seconds) are
-    shaded (gyro saturation). Yaw is unwrapped per series for readability.
+    shaded (gyro saturation). Roll and yaw are unwrapped per series for readability (near
+    pitch +-90 deg ZYX roll and yaw are ill-defined and jump; the metrics wrap differences).
     """
     if not series:
         raise ValueError("plot_rpy needs at least one series")
@@ -85,7 +86,8 @@ def plot_rpy(
     for s in series:
         rpy = np.degrees(Q.to_euler_zyx(np.asarray(s.quat, dtype=np.float64)))
         finite = np.isfinite(rpy).all(axis=1)
-        rpy[finite, 2] = np.degrees(np.unwrap(np.radians(rpy[finite, 2])))
+        for k in (0, 2):  # roll and yaw live on the circle; pitch is in [-90, 90]
+            rpy[finite, k] = np.degrees(np.unwrap(np.radians(rpy[finite, k])))
         t = np.asarray(s.ts, dtype=np.float64) - t0
         for i, ax in enumerate(axes):
             ax.plot(t, rpy[:, i], s.style, lw=1.0, label=s.label)

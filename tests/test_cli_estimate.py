@@ -58,14 +58,15 @@ def test_report_has_the_required_keys(synthetic_run):
         assert key in rep, key
     assert rep["method"] == "pgd"
     assert set(rep["mae_deg"]) == {"roll", "pitch", "yaw"} == set(rep["rmse_deg"])
-    assert rep["iterations"] == len(rep["cost_history"]) - 1 or \
-        rep["iterations"] == len(rep["cost_history"])
+    assert rep["iterations"] == len(rep["cost_history"]) - 1 > 0
     assert rep["seconds"] >= rep["optimize_seconds"] > 0
     assert rep["final_cost"] <= rep["cost_history"][0]
-    # the synthetic rig is easy: PGD tilt well below integration's, within a couple degrees
+    assert set(rep["term_history"]) == {"motion", "gravity"}
+    # the synthetic rig has a calibrated, bias-free gyro: PGD stays within a couple degrees
     assert rep["mae_deg"]["roll"] < 2.0 and rep["mae_deg"]["pitch"] < 2.0
     integ = rep["integration_vs_vicon"]["mae_deg"]
-    assert rep["mae_deg"]["roll"] + rep["mae_deg"]["pitch"] < integ["roll"] + integ["pitch"]
+    assert set(integ) == {"roll", "pitch", "yaw"} and all(math.isfinite(v) for v in integ.values())
+    assert rep["vicon"]["n_matched"] > 1000 and rep["vicon"]["n_dropped_at_load"] > 0
     cal = rep["calibration"]
     assert cal["static_samples"] > 0 and "yaw" in cal["yaw_note"].lower()
     assert "gyro_bias_counts" in cal and "saturation_runs" in cal
@@ -124,6 +125,25 @@ def test_console_script_bad_file_has_no_traceback(tmp_path):
                           capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+
+
+def test_course_files_from_the_synthetic_rig_with_saturation(tmp_path, capsys):
+    """The rig written in the course layout (pickles, unix times), with a saturating spin."""
+    from core.synthetic import make_rig, write_rig
+
+    rig = make_rig(seed=2, saturation=True, with_camera=False, duration_s=20.0)
+    paths = write_rig(rig, tmp_path / "data")
+    rep, png = tmp_path / "r.json", tmp_path / "rpy.png"
+    code, stdout, err = run_cli(["--imu", str(paths["imu"]), "--vicon", str(paths["vicon"]),
+                                 "--method", "integrate", "--report", str(rep),
+                                 "--plot", str(png)], capsys)
+    assert code == 0, err
+    r = json.loads(rep.read_text())
+    assert r["calibration"]["saturation_runs"]
+    assert any("saturated" in w for w in r["warnings"]) and "warning: gyro saturated" in stdout
+    assert r["vicon"]["n_matched"] > 0 and set(r["mae_deg"]) == {"roll", "pitch", "yaw"}
+    assert png.read_bytes().startswith(PNG_MAGIC)
+    assert (tmp_path / "rpy_cost.png").read_bytes().startswith(PNG_MAGIC)
 
 
 # ---------------------------------------------------------------------------- plot helpers

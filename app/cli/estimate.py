@@ -270,6 +270,7 @@ def run(args: argparse.Namespace) -> int:
             integration_broad=broad_int,
         )
 
+    report["warnings"] = _warnings(inp, res)
     grav = ev.gravity_consistency(samples, res.quat)
     smooth = ev.smoothness(res.ts, res.quat, gyro=samples.gyro)
     report["checks"] = {"gravity_consistency": grav.to_dict(), "smoothness": smooth.to_dict()}
@@ -350,5 +351,24 @@ def _summary(report: dict[str, Any], inp: Inputs, vic: Any, integ: Any, broad: A
                  f"over {grav.n_used} low-motion samples; smoothness: max jump "
                  f"{smooth.max_jump_deg:.2f} deg, {smooth.n_accel_outliers} angular-acceleration "
                  f"outliers")
+    lines.extend(f"warning: {w}" for w in report["warnings"])
     lines.append(f"note: {YAW_NOTE}")
     return "\n".join(lines)
+
+
+def _warnings(inp: Inputs, res: Any) -> list[str]:
+    """Facts the user should not miss (saturation, no static start, divergence)."""
+    out = []
+    cal = inp.calibration
+    runs = cal.get("saturation_runs") or []
+    if runs:
+        spans = ", ".join(f"{r['axis']} {r['t_start']:.2f}-{r['t_stop']:.2f} s" for r in runs[:4])
+        out.append(f"gyro saturated in {len(runs)} run(s), "
+                   f"{100 * float(cal.get('saturated_fraction', 0.0)):.1f} % of samples ({spans}"
+                   f"{' ...' if len(runs) > 4 else ''}); every estimator's yaw is wrong there")
+    if cal.get("static_samples", 1) == 0:
+        out.append("no initial static period found: gyro bias from the calibration file and "
+                   "q0 from the first samples")
+    if res.info.get("diverged"):
+        out.append(f"optimizer diverged: {res.info.get('status', '')}")
+    return out
