@@ -146,6 +146,26 @@ def test_course_files_from_the_synthetic_rig_with_saturation(tmp_path, capsys):
     assert (tmp_path / "rpy_cost.png").read_bytes().startswith(PNG_MAGIC)
 
 
+def test_clock_offset_reported_and_applied_on_request(tmp_path, capsys):
+    from core.synthetic import make_rig, write_rig
+
+    rig = make_rig(seed=4, vicon_clock_offset_s=0.06, with_camera=False, duration_s=20.0)
+    paths = write_rig(rig, tmp_path / "data")
+    common = ["--imu", str(paths["imu"]), "--vicon", str(paths["vicon"]), "--method",
+              "integrate", "--quiet"]
+    code, _, err = run_cli([*common, "--report", str(tmp_path / "a.json")], capsys)
+    assert code == 0, err
+    default = json.loads((tmp_path / "a.json").read_text())
+    assert default["clock_offset_estimate_s"] == pytest.approx(0.06, abs=0.01)
+    assert default["clock_offset_applied_s"] == 0.0
+    code, _, err = run_cli([*common, "--clock-offset", "auto", "--report",
+                            str(tmp_path / "b.json")], capsys)
+    assert code == 0, err
+    auto = json.loads((tmp_path / "b.json").read_text())
+    assert auto["clock_offset_applied_s"] == pytest.approx(0.06, abs=0.01)
+    assert auto["geodesic_mean_deg"] < default["geodesic_mean_deg"]
+
+
 # ---------------------------------------------------------------------------- plot helpers
 
 
