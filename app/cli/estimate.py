@@ -32,26 +32,30 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     from core.estimators import ESTIMATORS
 
     p = subparsers.add_parser(
-        name, help=help_text, description=help_text + ". BROAD .mat trials are auto-detected.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        name, help=help_text,
+        description=help_text + ". BROAD .mat trials are recognised by content (their opt_quat "
+        "is the reference). Outputs are never overwritten without --force.",
     )
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--imu", type=Path, help="IMU file: course .p / .npz, or a BROAD .mat")
     src.add_argument("--synthetic", action="store_true",
                      help="use the embedded synthetic rig (with its VICON) instead of a file")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig (default 0)")
     p.add_argument("--vicon", type=Path, help="VICON file to score against")
     p.add_argument("--method", default="pgd", choices=sorted(ESTIMATORS),
-                   help="estimator")
+                   help="estimator (default pgd: the seed's cost, equal weights); "
+                   + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,
-                   help="maximum iterations (default: the method's own)")
-    p.add_argument("--lr", type=float, default=None, help="learning rate alpha")
+                   help="maximum iterations (default: the method's own; PGD 200)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="learning rate alpha (default: the method's own; PGD 0.02)")
     p.add_argument("--tol", type=float, default=None,
-                   help="relative cost-decrease tolerance; 0 = run all iterations")
+                   help="stop when the relative cost decrease per iteration is below X; "
+                        "0 = run all iterations (PGD default 0)")
     p.add_argument("--calib", type=Path, help="calibration JSON (default: shipped one)")
     p.add_argument("--clock-offset", default="0",
                    help="VICON clock minus IMU clock in seconds, or 'auto' to estimate and "
-                        "apply it (it is always estimated and reported)")
+                        "apply it (default 0; it is always estimated and reported)")
     p.add_argument("--out", type=Path, help="write the trajectory (.npz: ts, quat)")
     p.add_argument("--report", type=Path, help="write the JSON report")
     p.add_argument("--plot", type=Path,
