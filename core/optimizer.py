@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
@@ -107,6 +108,61 @@ class CostRecord:
 ProgressCallback = Callable[[int, float], None]
 
 
+class _TraceCounter:
+    def __init__(self) -> None:
+        self.count = 0
+
+
+_CACHE_SIZE = 8
+_cache: OrderedDict[tuple[Any, ...], tuple[Any, _TraceCounter]] = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def _chunk_function(cost: SeedCost, gradient: str, chunk: int, n: int,
+                    tracer: _TraceCounter) -> Callable[..., tuple[Any, Any]]:
+    """``(Q, lr, n_iter, weights, inputs) -> (Q', costs (chunk+1, n_terms))``: ``n_iter <=
+    chunk`` PGD updates of the padded state; ``costs[i]`` is the cost after ``i`` updates."""
+
+    def run_chunk(Q: Any, lr: Any, n_iter: Any, weights: Any, inputs: CostInputs):
+        tracer.count += 1  # Python side effect: runs only while tracing
+        hist = jnp.zeros((chunk + 1, len(cost.terms)), dtype=Q.dtype)
+
+        def body(i: Any, carry: tuple[Any, Any]) -> tuple[Any, Any]:
+            Qc, h = carry
+            vals, g = cost.value_and_grad(Qc, inputs, weights, gradient=gradient)
+            un = jnp.stack([Qc[k, 1:n] - lr * g[k] for k in range(4)])
+            un = jax.lax.optimization_barrier(un)  # materialise before normalising
+            inv = jax.lax.rsqrt(jnp.sum(un * un, axis=0, keepdims=True))
+            return Qc.at[:, 1:n].set(un * inv), h.at[i].set(vals)
+
+        Q, hist = jax.lax.fori_loop(0, n_iter, body, (Q, hist))
+        if gradient == "analytic":  # same value definitions as inside the loop
+            final = cost.value_and_grad(Q, inputs, weights, gradient="analytic")[0]
+        else:
+            final = cost.term_values(Q, inputs, weights)
+        return Q, hist.at[n_iter].set(final)
+
+    return run_chunk
+
+
+def _compiled_chunk(key: tuple[Any, ...], args: tuple[Any, ...], cost: SeedCost
+                    ) -> tuple[Any, _TraceCounter]:
+    with _cache_lock:
+        hit = _cache.get(key)
+        if hit is not None:
+            _cache.move_to_end(key)
+            return hit
+    n, chunk, gradient = key[:3]
+    tracer = _TraceCounter()
+    fn = _chunk_function(cost, gradient, chunk, n, tracer)
+    compiled = jax.jit(fn).lower(*args).compile()
+    with _cache_lock:
+        _cache[key] = (compiled, tracer)
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+    return compiled, tracer
+
+
 class PGDOptimizer:
     """Projected gradient descent on the seed cost, driven step by step.
 
@@ -123,8 +179,7 @@ class PGDOptimizer:
     Attributes:
         compile_seconds: time spent tracing + compiling (once).
         optimize_seconds: time spent in the iterations (compiled calls), accumulated.
-        trace_count: how many times the chunk function was traced (1 after compiling; a
-            learning-rate change must not increase it).
+        trace_count: how many times the chunk function was traced (see the property).
     """
 
     def __init__(
@@ -174,7 +229,7 @@ class PGDOptimizer:
         self._best_iter = 0  # (state, iteration, learning rate) it is reproduced from
         self._best_anchor: tuple[Any, int, float] = (self._state, 0, self._lr)
         self._compiled: Any = None
-        self.trace_count = 0
+        self._tracer: _TraceCounter | None = None
         self.compile_seconds = 0.0
         self.optimize_seconds = 0.0
         self.converged = False
@@ -184,40 +239,23 @@ class PGDOptimizer:
     # ---------------------------------------------------------------------------------------
     # compiled chunk
 
-    def _chunk_fn(self) -> Callable[..., tuple[Any, Any]]:
-        cost, gradient, chunk = self.cost, self.config.gradient, self.config.chunk
-        n = self.inputs.n
-
-        def run_chunk(Q: Any, lr: Any, n_iter: Any, weights: Any, inputs: CostInputs):
-            self.trace_count += 1  # Python side effect: runs only while tracing
-            hist = jnp.zeros((chunk + 1, len(cost.terms)), dtype=Q.dtype)
-
-            def body(i: Any, carry: tuple[Any, Any]) -> tuple[Any, Any]:
-                Qc, h = carry
-                vals, g = cost.value_and_grad(Qc, inputs, weights, gradient=gradient)
-                un = jnp.stack([Qc[k, 1:n] - lr * g[k] for k in range(4)])
-                un = jax.lax.optimization_barrier(un)  # materialise before normalising
-                inv = jax.lax.rsqrt(jnp.sum(un * un, axis=0, keepdims=True))
-                return Qc.at[:, 1:n].set(un * inv), h.at[i].set(vals)
-
-            Q, hist = jax.lax.fori_loop(0, n_iter, body, (Q, hist))
-            if gradient == "analytic":  # same value definitions as inside the loop
-                final = cost.value_and_grad(Q, inputs, weights, gradient="analytic")[0]
-            else:
-                final = cost.term_values(Q, inputs, weights)
-            return Q, hist.at[n_iter].set(final)
-
-        return run_chunk
-
     def compile(self) -> None:
-        """Trace and compile the fused chunk (idempotent); records the initial cost."""
+        """Trace and compile the fused chunk (idempotent); records the initial cost.
+
+        Executables are cached per (N, chunk, gradient, dtype, cost) in this process, so a new
+        optimizer for another recording of the same length (or after a reset) starts at once.
+        """
         with self._step_lock:
             if self._compiled is not None:
                 return
             t0 = time.perf_counter()
             args = (self._state, jnp.asarray(self._lr, self._dtype), jnp.asarray(0, jnp.int32),
                     self._weights, self.inputs)
-            self._compiled = jax.jit(self._chunk_fn()).lower(*args).compile()
+            # weights are traced arguments: the executable depends on the terms, not on them
+            terms = tuple((t.name, t.residual, t.value_and_grad) for t in self.cost.terms)
+            key = (self.inputs.n, self.config.chunk, self.config.gradient, self.config.dtype,
+                   terms)
+            self._compiled, self._tracer = _compiled_chunk(key, args, self.cost)
             self.compile_seconds = time.perf_counter() - t0
             _, hist = self._compiled(*args)
             vals = np.asarray(hist[0], dtype=np.float64)
@@ -226,6 +264,13 @@ class PGDOptimizer:
                 self._best = self._records[0].total
                 self._best_iter, self._best_anchor = 0, (self._state, 0, self._lr)
                 self.status = "ready"
+
+    @property
+    def trace_count(self) -> int:
+        """Times the chunk function of this optimizer's shape/config was traced in this process
+        (1 once compiled; changing the learning rate, weights or iteration count must not
+        increase it)."""
+        return self._tracer.count if self._tracer is not None else 0
 
     def _record(self, iteration: int, vals: np.ndarray, lr: float) -> CostRecord:
         terms = MappingProxyType({name: float(v) for name, v in zip(self.cost.names, vals,
