@@ -136,8 +136,16 @@ def test_image_alpha_preview_and_input_checks():
     assert s.image().shape == (480, 960, 4) and not s.image()[..., 3].any()
     s.add(frame, np.eye(3))
     img = s.image()
-    assert set(np.unique(img[..., 3])) == {0, 255}
-    assert (img[img[..., 3] == 255][:, :3] == 90).all()
+    a = img[..., 3]
+    # alpha is 255 inside, 0 outside, partial only on the antialiased 1 px boundary
+    partial = (a > 0) & (a < 255)
+    near_empty = cv2.dilate((a == 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert partial.any() and not np.any(partial & ~near_empty)
+    assert (a == 255).sum() > 50 * partial.sum()
+    # colours are straight (not premultiplied) also on the boundary (up to the quantisation
+    # of faint alpha)
+    assert np.abs(img[a == 255][:, :3].astype(int) - 90).max() <= 1
+    assert np.abs(img[a >= 64][:, :3].astype(int) - 90).max() <= 3
     img[...] = 0  # image() is a copy
     assert s.image()[..., 3].any()
     p = s.preview(240)

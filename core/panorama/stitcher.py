@@ -11,8 +11,8 @@ spans all columns up to that pole). For the pixels of the box the frame coordina
 of ``R^T d_w`` are evaluated exactly on a coarse grid (every 4 panorama pixels, using the
 separable grid ``d_w = (cos lat cos lon, cos lat sin lon, sin lat)``) and upsampled bilinearly
 (error ~0.01 frame pixel). The frame is then sampled bilinearly with ``cv2.remap``: with
-``blend="last"`` into a scratch box whose fully-inside pixels (alpha 255) are copied onto the
-panorama, with
+``blend="last"`` directly into the panorama (``BORDER_TRANSPARENT``: pixels the frame does not
+see stay untouched, the 1 px fringe is blended with what is there), with
 ``blend="mean"`` as premultiplied ``(w r, w g, w b, w)`` added to float accumulators, ``w``
 the tent weight ``(1-|x|)(1-|y|)`` of the distance from the frame centre. Inverse mapping
 leaves no holes by construction; memory is the panorama plus one frame footprint.
@@ -143,16 +143,13 @@ class Stitcher:
         if self.blend == "last":
             cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             for bx in boxes:
-                # Sample into a scratch box, then copy only pixels whose bilinear support lies
-                # fully inside the frame (alpha 255): cv2 writes a 1 px fringe outside the
-                # frame blended with transparent black, which must not overwrite the panorama.
-                hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
-                tmp = self._buffer("last", (hh, ww)).view(np.uint8).reshape(hh, ww, 4)
-                cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR, dst=tmp,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                # alpha == 255 <=> the pixel as little-endian int32 lies in [-2^24, -1]
-                full = cv2.inRange(tmp.view(np.int32)[..., 0], -(1 << 24), -1)
-                cv2.copyTo(tmp, full, dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1])
+                # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
+                # fringe around the frame cv2 blends the frame with the existing panorama
+                # (antialiased edges; over empty panorama this gives premultiplied colour with
+                # partial alpha, which image() converts to straight alpha).
+                cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR,
+                          dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
+                          borderMode=cv2.BORDER_TRANSPARENT)
         else:
             cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             np.multiply(self._src, self._weight4, out=self._srcf)
@@ -265,24 +262,33 @@ class Stitcher:
         jr, jc = (hh + 2 * S) // S + 1, (ww + 2 * S) // S + 1
         lat = P.row_to_lat(bx.r0 - S + S / 2.0 + S * np.arange(jr))
         lon = P.col_to_lon(bx.c0 - S + S / 2.0 + S * np.arange(jc))
-        cl, sl = np.cos(lat)[:, None], np.sin(lat)[:, None]
+        cl, sl = np.cos(lat), np.sin(lat)
         co, si = np.cos(lon), np.sin(lon)
-        # body-frame direction components: R^T (cos lat cos lon, cos lat sin lon, sin lat)
-        x = cl * (Rt[0, 0] * co + Rt[0, 1] * si) + sl * Rt[0, 2]
-        y = cl * (Rt[1, 0] * co + Rt[1, 1] * si) + sl * Rt[1, 2]
-        z = cl * (Rt[2, 0] * co + Rt[2, 1] * si) + sl * Rt[2, 2]
-        bad = x < _COS_MAX_OFF_AXIS
-        any_bad = bool(bad.any())
         cam = self.camera
         uv = np.empty((jr, jc, 2), dtype=np.float32)
-        if any_bad:
-            x = np.where(bad, 1.0, x)
         if isinstance(cam, PinholeCamera):
+            # rows of M: numerators u x, v x and x of the pinhole projection of R^T d_w;
+            # each is cos(lat) (m0 cos lon + m1 sin lon) + sin(lat) m2 (separable grid)
+            M = np.array([[cam.cx, -cam.fx, 0.0], [cam.cy, 0.0, -cam.fy], [1.0, 0.0, 0.0]]) @ Rt
+            B = M[:, 0:1] * co + M[:, 1:2] * si  # (3, jc)
+            P = np.multiply.outer(cl, B)  # (jr, 3, jc)
+            P += np.multiply.outer(sl, M[:, 2])[:, :, None]
+            x = P[:, 2]
+            bad = x < _COS_MAX_OFF_AXIS
+            any_bad = bool(bad.any())
+            if any_bad:
+                x[bad] = 1.0
             inv = 1.0 / x
-            uv[..., 0] = cam.cx - cam.fx * (y * inv)
-            uv[..., 1] = cam.cy - cam.fy * (z * inv)
+            np.multiply(P[:, 0], inv, out=uv[..., 0])
+            np.multiply(P[:, 1], inv, out=uv[..., 1])
         else:
-            u, v, _ = cam.project(np.stack([x, y, z], axis=-1))
+            cl, sl = cl[:, None], sl[:, None]
+            x = cl * (Rt[0, 0] * co + Rt[0, 1] * si) + sl * Rt[0, 2]
+            y = cl * (Rt[1, 0] * co + Rt[1, 1] * si) + sl * Rt[1, 2]
+            z = cl * (Rt[2, 0] * co + Rt[2, 1] * si) + sl * Rt[2, 2]
+            bad = x < _COS_MAX_OFF_AXIS
+            any_bad = bool(bad.any())
+            u, v, _ = cam.project(np.stack([np.where(bad, 1.0, x), y, z], axis=-1))
             uv[..., 0] = u
             uv[..., 1] = v
         if any_bad:
@@ -315,7 +321,7 @@ class Stitcher:
     def image(self) -> np.ndarray:
         """The panorama so far, ``(H, W, 4)`` uint8 RGBA, alpha 255 where covered, else 0."""
         if self.blend == "last":
-            return self._rgba.copy()
+            return _unpremultiply_fringe(self._rgba.copy())
         return _resolve_mean(self._acc)
 
     def preview(self, max_width: int = 960) -> np.ndarray:
@@ -329,9 +335,21 @@ class Stitcher:
         w = max(1, int(max_width))
         h = max(1, round(self.height * w / self.width))
         if self.blend == "last":
-            return cv2.resize(self._rgba, (w, h), interpolation=cv2.INTER_AREA)
+            small = cv2.resize(self._rgba, (w, h), interpolation=cv2.INTER_AREA)
+            return _unpremultiply_fringe(small)
         acc = cv2.resize(self._acc, (w, h), interpolation=cv2.INTER_AREA)
         return _resolve_mean(acc)
+
+
+def _unpremultiply_fringe(rgba: np.ndarray) -> np.ndarray:
+    """Straight alpha for the partially covered fringe (0 < alpha < 255), in place."""
+    a = rgba[..., 3]
+    fringe = (a > 0) & (a < 255)
+    if fringe.any():
+        px = rgba[fringe].astype(np.float32)
+        px[:, :3] *= 255.0 / px[:, 3:4]
+        rgba[fringe] = np.clip(px + 0.5, 0, 255).astype(np.uint8)
+    return rgba
 
 
 def _resolve_mean(acc: np.ndarray) -> np.ndarray:
