@@ -91,8 +91,7 @@ def run_broad(root: Path, methods: list[str], tqdm) -> dict:
         print(f"BROAD trials not found under {root}; skipping them")
         return {}
     per: dict[str, dict[str, dict[str, float]]] = {m: {} for m in methods}
-    print(f"\nBROAD inclination RMSE [deg] (6-D: heading has no reference)\n{'trial':<40}"
-          + "".join(f"{m:>12}" for m in methods))
+    lines = []
     for path in tqdm(trials, desc="BROAD", unit="trial", leave=False):
         trial = load_broad(path)
         q0 = initial_orientation(trial.samples)
@@ -101,7 +100,10 @@ def run_broad(root: Path, methods: list[str], tqdm) -> dict:
             res = estimate(trial.samples, method, q0=q0)
             per[method][path.stem] = broad_errors(res.quat, trial.ref_quat, trial.movement)
             vals.append(per[method][path.stem]["inclination_rmse_deg"])
-        print(f"{path.stem:<40}" + "".join(f"{v:12.2f}" for v in vals))
+        lines.append(f"{path.stem:<40}" + "".join(f"{v:12.2f}" for v in vals))
+    print(f"\nBROAD inclination RMSE [deg] (6-D: heading has no reference)\n{'trial':<40}"
+          + "".join(f"{m:>12}" for m in methods))
+    print("\n".join(lines))
     out: dict = {"per_trial": per}
     if (root / "trials.json").is_file():
         groups = load_broad_groups(root / "trials.json")
