@@ -166,6 +166,53 @@ def test_clock_offset_reported_and_applied_on_request(tmp_path, capsys):
     assert auto["geodesic_mean_deg"] < default["geodesic_mean_deg"]
 
 
+def write_synthetic_broad(path: Path, *, tilt_deg: float = 20.0, rate: float = 2000.0 / 7.0,
+                          seconds: float = 12.0) -> np.ndarray:
+    """A BROAD-format .mat: tilted static start (3 s), then rotation; exact gyro and
+    accelerometer (m/s^2); opt_quat with a NaN dropout. Returns the true quaternions."""
+    import scipy.io
+
+    from core import quaternion as Q
+
+    n = int(seconds * rate)
+    t = np.arange(n) / rate
+    s = np.clip(t - 3.0, 0.0, None)
+    rpy = np.stack([math.radians(tilt_deg) + 0.5 * np.sin(0.9 * s) * (1 - np.exp(-s)),
+                    0.3 * np.sin(0.6 * s) * (1 - np.exp(-s)), 0.8 * s], axis=-1)
+    q = Q.from_euler_zyx(rpy)
+    rel = Q.multiply(Q.conjugate(q[:-1]), q[1:])
+    gyro = np.vstack([Q.to_rotvec(rel) * rate, np.zeros((1, 3))])
+    acc = 9.81 * Q.rotate(Q.conjugate(q), np.array([0.0, 0.0, 1.0]))
+    ref = q.copy()
+    ref[n // 2: n // 2 + 50] = np.nan
+    movement = (t > 3.0).astype(np.uint8)[:, None]
+    scipy.io.savemat(path, {"imu_gyr": gyro, "imu_acc": acc, "imu_mag": np.zeros((n, 3)),
+                            "opt_quat": ref, "movement": movement,
+                            "sampling_rate": np.array([[rate]]), "info": "synthetic"})
+    return q
+
+
+def test_broad_format_synthetic_trial(tmp_path, capsys):
+    """BROAD .mat recognised by content; q0 tilt from the accelerometer; inclination scored."""
+    trial = tmp_path / "trial_without_suffix"
+    q_true = write_synthetic_broad(trial)
+    rep, out = tmp_path / "b.json", tmp_path / "b.npz"
+    code, stdout, err = run_cli(["--imu", str(trial), "--method", "integrate", "--report",
+                                 str(rep), "--out", str(out)], capsys)
+    assert code == 0, err
+    r = json.loads(rep.read_text())
+    # exact gyro + tilt-initialised q0 reproduce the truth (q0 = identity would be 20 deg off)
+    assert r["inclination_rmse_deg"] < 0.05
+    assert r["broad"]["n_scored"] == int(np.sum(np.arange(len(q_true)) / (2000 / 7) > 3.0)) - 50
+    assert "meaningless" in r["broad"]["note"] and "inclination" in stdout
+    with np.load(out) as z:
+        assert z["quat"].shape == q_true.shape
+        assert np.allclose(z["ts"], np.arange(len(q_true)) / (2000 / 7))
+    code, _, err = run_cli(["--imu", str(trial), "--calib", str(tmp_path / "c.json"),
+                            "--quiet"], capsys)
+    assert code == 2 and "--calib" in err
+
+
 # ---------------------------------------------------------------------------- plot helpers
 
 

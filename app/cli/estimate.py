@@ -106,6 +106,10 @@ def _load(args: argparse.Namespace) -> Inputs:
     from core.io import is_broad, load_broad, load_imu, load_vicon
     from core.plots import saturation_spans
 
+    if args.imu is not None and args.imu.exists() and is_broad(args.imu) \
+            and args.calib is not None:
+        raise DataError(args.calib, "BROAD trials are already in SI units; --calib does not "
+                        "apply")
     calib = Calibration.from_json(args.calib) if args.calib is not None else None
     if args.synthetic:
         from core.synthetic import make_rig
@@ -120,9 +124,6 @@ def _load(args: argparse.Namespace) -> Inputs:
     if not path.exists():
         raise DataError(path, "no such file")
     if is_broad(path):
-        if args.calib is not None:
-            raise DataError(args.calib, "BROAD trials are already in SI units; --calib does "
-                            "not apply")
         trial = load_broad(path)
         vicon = load_vicon(args.vicon) if args.vicon is not None else None
         return Inputs(str(path), trial.samples, vicon=vicon, broad=trial,
