@@ -16,6 +16,7 @@ import argparse
 import math
 import os
 import time
+import tracemalloc
 
 import cv2
 import numpy as np
@@ -34,25 +35,19 @@ from core.panorama import (
 from core.synthetic import load_world_image, make_rig
 
 
-def _rss_mb(field: str) -> float:
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith(field + ":"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return math.nan
-
-
-def _reset_peak() -> bool:
-    """Reset the kernel's peak-RSS counter (Linux); False if not possible."""
-    try:
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-        return True
-    except OSError:
-        return False
+def _peak_mb(proj, blend: str, cam: Camera, ori, n: int) -> float:
+    """Peak numpy memory (tracemalloc) of stitching the first ``n`` frames, MB: the stitcher's
+    panorama, accumulators, scratch buffers and temporaries (the input is not counted)."""
+    idx = np.zeros(len(cam), bool)
+    idx[:n] = ori.used[:n]
+    sub = type(ori)(R=ori.R, used=idx)
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    st = Stitcher(proj, blend=blend)
+    stitch(st, cam, sub)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return peak / 2**20
 
 
 def _psnr(rgba: np.ndarray, ref: np.ndarray) -> float:
@@ -111,29 +106,32 @@ def main() -> None:
           f"(input {clean.nbytes / 2**20:.0f} MB per set)")
 
     n_b = min(args.baseline_frames, args.frames)
+    c0 = time.process_time()
     base = splat_baseline(clean[:n_b], ori.R[:n_b], args.width)
-    print(f"numpy forward splat baseline: {base:.0f} frames/s ({n_b} frames)")
+    base_cpu = n_b / (time.process_time() - c0)
+    print(f"numpy forward splat baseline: {base:.0f} frames/s wall, {base_cpu:.0f} per CPU "
+          f"second ({n_b} frames)")
 
     print(f"\n{'projection':12s} {'blend':5s} {'frames':>6s} {'stitch s':>8s} {'frames/s':>8s} "
-          f"{'x splat':>7s} {'peak MB':>7s} {'coverage':>8s} {'PSNR clean':>10s} "
-          f"{'PSNR noisy':>10s} {'fps course':>10s}")
+          f"{'x splat':>7s} {'cpu f/s':>7s} {'MB@200':>6s} {'MB@all':>6s} {'coverage':>8s} "
+          f"{'PSNR clean':>10s} {'PSNR noisy':>10s} {'fps course':>10s}")
     for proj in (Equirectangular(args.width), Cylindrical(args.width)):
         gt = _ground_truth(world, proj)
         for blend in ("last", "mean"):
             st = Stitcher(proj, blend=blend)
             cam = Camera("bench", cam_ts, clean)
-            rss0 = _rss_mb("VmRSS")
-            peak_ok = _reset_peak()
+            c0 = time.process_time()
             rep = stitch(st, cam, ori)
-            peak = _rss_mb("VmHWM") - rss0 if peak_ok else math.nan
+            cpu_fps = rep.frames_used / (time.process_time() - c0)
             psnr_clean = _psnr(st.image(), gt)
+            mem = [_peak_mb(proj, blend, cam, ori, n) for n in (200, args.frames)]
             st2 = Stitcher(proj, blend=blend)
             rep2 = stitch(st2, Camera("bench", cam_ts, noisy), ori)
             psnr_noisy = _psnr(st2.image(), gt)
             print(f"{proj.name:12s} {blend:5s} {rep.frames_used:6d} {rep.stitch_seconds:8.2f} "
                   f"{rep.frames_per_second:8.0f} {rep.frames_per_second / base:7.2f} "
-                  f"{peak:7.0f} {rep.coverage:8.3f} {psnr_clean:10.2f} {psnr_noisy:10.2f} "
-                  f"{rep2.frames_per_second:10.0f}")
+                  f"{cpu_fps:7.0f} {mem[0]:6.1f} {mem[1]:6.1f} {rep.coverage:8.3f} "
+                  f"{psnr_clean:10.2f} {psnr_noisy:10.2f} {rep2.frames_per_second:10.0f}")
     # a rotation error of a few degrees lowers PSNR clearly
     proj = Equirectangular(args.width)
     gt = _ground_truth(world, proj)
@@ -142,7 +140,9 @@ def main() -> None:
     for k in range(args.frames):
         st.add(clean[k], ori.R[k] @ err)
     print(f"\nPSNR with a 3 deg yaw error (spherical, last): {_psnr(st.image(), gt):.2f} dB")
-    print("'fps course' = frames read from the course's (H, W, 3, K) layout (block transposed)")
+    print("'fps course' = frames read from the course's (H, W, 3, K) layout (block transposed);"
+          " 'cpu f/s' = frames per CPU second of this process (all threads); MB@n = peak numpy "
+          "memory of the stitcher over the first n frames")
     print(f"load at the end: {os.getloadavg()[0]:.2f}")
 
 

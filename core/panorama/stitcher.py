@@ -34,7 +34,7 @@ from .projection import TWO_PI, Equirectangular, Projection
 BLENDS = ("last", "mean")
 
 #: border samples per image edge used to bound a frame's footprint
-_BORDER_N = 48
+_BORDER_N = 32
 #: footprint safety margin, panorama pixels
 _MARGIN_PX = 2
 #: remap maps are evaluated exactly on a grid of at most this spacing (degrees, for a camera
@@ -43,6 +43,8 @@ _MAP_STEP_DEG = 0.75
 #: directions further off the optical axis than 80 degrees are never sampled
 _COS_MAX_OFF_AXIS = math.cos(math.radians(80.0))
 _SENTINEL = -1.0e6
+#: coarse grid samples kept beyond the panorama on each side
+_GRID_PAD = 3
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,11 @@ class Stitcher:
         step = math.radians(_MAP_STEP_DEG) * math.sqrt(277.0 / focal)
         #: map grid step in panorama pixels (1 = exact maps)
         self.map_step = max(1, int(step / (2.0 * math.pi / P.width)))
+        S, o = self.map_step, _GRID_PAD
+        lat = P.row_to_lat(S * (np.arange(-o, P.height // S + o + 1)) + S / 2.0)
+        lon = P.col_to_lon(S * (np.arange(-o, P.width // S + o + 1)) + S / 2.0)
+        self._cl, self._sl = np.cos(lat), np.sin(lat)
+        self._co, self._si = np.cos(lon), np.sin(lon)
         self._src = np.empty((h, w, 4), dtype=np.uint8)
         self._src[..., 3] = 255
         if blend == "mean":
@@ -200,21 +207,23 @@ class Stitcher:
         the footprint; at most two boxes, split at the lon = +-pi seam)."""
         P = self.projection
         R = np.asarray(R, dtype=np.float64)
-        b = self._border @ R.T  # world border rays (closed loop)
-        x, y, z = b[:, 0], b[:, 1], b[:, 2]
-        lat = np.arctan2(z, np.hypot(x, y))
-        lat_min, lat_max = float(lat.min()), float(lat.max())
+        # longitude of the optical axis; border longitudes are taken relative to it (a view
+        # that does not contain a pole spans less than 180 deg of longitude around its axis)
+        lon_axis = math.atan2(R[1, 0], R[0, 0]) if abs(R[2, 0]) < 0.999999 else 0.0
+        ca, sa = math.cos(lon_axis), math.sin(lon_axis)
+        Rz = np.array([[ca, sa, 0.0], [-sa, ca, 0.0], [0.0, 0.0, 1.0]])
+        b = self._border @ (Rz @ R).T  # world border rays, rotated by -lon_axis about z
+        z = b[:, 2]
+        lat_min = math.asin(max(-1.0, min(1.0, float(z.min()))))
+        lat_max = math.asin(max(-1.0, min(1.0, float(z.max()))))
         step = self._border_step
         bulge = step * step / 8.0 + _MARGIN_PX * 2.0 * math.pi / P.width
-        # a pole inside the view (or too close to the border samples to unwrap longitude);
-        # R^T (0, 0, +-1) = +-R[2]
-        u, v, front = self.camera.project(np.stack([R[2], -R[2]]))
-        inside = front & (u >= -1.0) & (u <= self.camera.width) & (v >= -1.0) & \
-            (v <= self.camera.height)
+        # a pole inside the view (or too close to the border samples): R^T (0, 0, +-1) = +-R[2]
+        north, south = self._sees(R[2]), self._sees(-R[2])
         near_lat = math.pi / 2 - 3.0 * step
-        if inside[0] or lat_max > near_lat:
+        if north or lat_max > near_lat:
             lat_lo, lat_hi, pole = lat_min - bulge, math.pi / 2, True
-        elif inside[1] or lat_min < -near_lat:
+        elif south or lat_min < -near_lat:
             lat_lo, lat_hi, pole = -math.pi / 2, lat_max + bulge, True
         else:
             lat_lo, lat_hi, pole = lat_min - bulge, lat_max + bulge, False
@@ -228,42 +237,56 @@ class Stitcher:
             return []
         if pole:
             return [Box(r0, r1, 0, P.width)]
-        lon = np.arctan2(y, x)
-        d = np.diff(lon)
-        d -= TWO_PI * np.round(d / TWO_PI)
-        cum = np.cumsum(d)  # unwrapped longitude relative to lon[0]
-        lon_lo = float(lon[0]) + min(0.0, float(cum.min()))
-        lon_hi = float(lon[0]) + max(0.0, float(cum.max()))
+        lon = np.arctan2(b[:, 1], b[:, 0])
+        lon_lo = lon_axis + float(lon.min())
+        lon_hi = lon_axis + float(lon.max())
         cos_max = max(math.cos(max(abs(lat_lo), abs(lat_hi))), 1e-3)
         lon_margin = bulge / cos_max
-        c0 = math.floor(float(P.lon_to_col(lon_hi + lon_margin))) - 1
-        c1 = math.ceil(float(P.lon_to_col(lon_lo - lon_margin))) + 1
-        if c1 - c0 >= P.width:
-            return [Box(r0, r1, 0, P.width)]
-        c0m = c0 % P.width
+        w = P.width
+        c0 = math.floor(w * (0.5 - (lon_hi + lon_margin) / TWO_PI)) - 1
+        c1 = math.ceil(w * (0.5 - (lon_lo - lon_margin) / TWO_PI)) + 1
+        if c1 - c0 >= w:
+            return [Box(r0, r1, 0, w)]
+        c0m = c0 % w
         c1m = c0m + (c1 - c0)
-        if c1m <= P.width:
+        if c1m <= w:
             return [Box(r0, r1, c0m, c1m)]
-        return [Box(r0, r1, c0m, P.width), Box(r0, r1, 0, c1m - P.width)]
+        return [Box(r0, r1, c0m, w), Box(r0, r1, 0, c1m - w)]
+
+    def _sees(self, d: np.ndarray) -> bool:
+        """Whether body direction ``d`` projects into the image (1 px tolerance)."""
+        if d[0] <= 1e-12:
+            return False
+        cam = self.camera
+        if isinstance(cam, PinholeCamera):
+            u = cam.cx - cam.fx * d[1] / d[0]
+            v = cam.cy - cam.fy * d[2] / d[0]
+        else:
+            uu, vv, _ = cam.project(d)
+            u, v = float(uu), float(vv)
+        return -1.0 <= u <= cam.width and -1.0 <= v <= cam.height
 
     def maps(self, Rt: np.ndarray, bx: Box) -> np.ndarray:
         """``cv2.remap`` map ``(r1-r0, c1-c0, 2)`` float32 of frame (column, row) for a box.
 
         ``Rt`` is ``R^T`` (world -> body). The camera projection is evaluated exactly on a
-        coarse grid (every ``map_step`` panorama pixels, extended one step beyond the box)
+        coarse grid (every ``map_step`` panorama pixels on a fixed global grid, extended one
+        step beyond the box)
         and upsampled bilinearly; the map is smooth, so this is accurate to ~0.01 frame pixels
         (tested) at a fraction of the cost. Directions more than 80 degrees off the optical
         axis get a sentinel far outside the frame, so they (and cells mixing them with valid
         samples) are never sampled.
         """
         S = self.map_step
-        P = self.projection
         hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
-        jr, jc = (hh + 2 * S) // S + 1, (ww + 2 * S) // S + 1
-        lat = P.row_to_lat(bx.r0 - S + S / 2.0 + S * np.arange(jr))
-        lon = P.col_to_lon(bx.c0 - S + S / 2.0 + S * np.arange(jc))
-        cl, sl = np.cos(lat), np.sin(lat)
-        co, si = np.cos(lon), np.sin(lon)
+        # coarse samples on the global grid (centres at S j + S/2), one step beyond the box
+        jr0, jr1 = bx.r0 // S - 1, -(-bx.r1 // S) + 1
+        jc0, jc1 = bx.c0 // S - 1, -(-bx.c1 // S) + 1
+        jr, jc = jr1 - jr0 + 1, jc1 - jc0 + 1
+        o = _GRID_PAD
+        cl, sl = self._cl[jr0 + o:jr1 + 1 + o], self._sl[jr0 + o:jr1 + 1 + o]
+        co, si = self._co[jc0 + o:jc1 + 1 + o], self._si[jc0 + o:jc1 + 1 + o]
+        dr, dc = bx.r0 - S * jr0, bx.c0 - S * jc0  # box origin in the upsampled grid
         cam = self.camera
         uv = np.empty((jr, jc, 2), dtype=np.float32)
         if isinstance(cam, PinholeCamera):
@@ -294,10 +317,10 @@ class Stitcher:
         if any_bad:
             uv[bad] = _SENTINEL
         if S == 1:
-            return uv[1:1 + hh, 1:1 + ww]
+            return uv[dr:dr + hh, dc:dc + ww]
         buf = self._buffer("map", (jr * S, jc * S, 2))
         cv2.resize(uv, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
-        return buf[S:S + hh, S:S + ww]
+        return buf[dr:dr + hh, dc:dc + ww]
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A reusable contiguous float32 work array of ``shape`` (grown on demand): fresh
