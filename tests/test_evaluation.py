@@ -337,3 +337,27 @@ def test_smoothness_detects_a_jump(times):
     assert j.max_jump_deg == pytest.approx(10.0, abs=1.5)
     assert j.n_accel_outliers >= 1
     assert j.gyro_residual_rms_dps > smooth.gyro_residual_rms_dps
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-179.0, 179.0), st.floats(-40.0, 40.0), st.floats(-40.0, 40.0))
+def test_any_heading_offset_is_removed_for_any_start_tilt(psi_deg, roll0_deg, pitch0_deg):
+    t = 100.0 + np.arange(0.0, 4.0, 0.01)
+    rpy = truth_rpy(t - 100.0) + np.radians([roll0_deg, pitch0_deg, 0.0])
+    q_true = Q.from_euler_zyx(rpy)
+    q_est = Q.multiply(qz(math.radians(psi_deg)), q_true)
+    m = evaluate_vicon(t, q_est, make_vicon(t, q_true))
+    assert wrap_deg(np.array(m.yaw_offset_deg + psi_deg)) == pytest.approx(0.0, abs=1e-6)
+    assert m.geodesic_mean_deg < 1e-4
+
+
+@pytest.mark.shared_data
+def test_real_broad_groups(broad_dir):
+    groups = load_broad_groups(broad_dir / "trials.json")
+    assert len(groups["all_trials"]) == 39
+    assert set(groups["undisturbed"]).isdisjoint(groups["disturbed"])
+    present = {p.stem for p in broad_dir.glob("*.mat")}
+    per = {name: {"inclination_rmse_deg": float(i)} for i, name in enumerate(sorted(present))}
+    gm = broad_group_means(per, groups)
+    assert gm["all_trials"]["n_trials"] == len(present)
+    assert gm["all_trials"]["inclination_rmse_deg"] == pytest.approx((len(present) - 1) / 2)
