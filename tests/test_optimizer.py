@@ -252,3 +252,23 @@ def test_real_set_seed_figures(ece276a_dir) -> None:
     fast = PGDOptimizer(samples, q0, PGDConfig(learning_rate=0.1, iterations=100))
     fast.run()
     assert fast.diverged
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 64, 65, 1001])
+def test_integration_matches_sequential_loop(n: int) -> None:
+    """The blocked prefix product equals q_{t+1} = q_t o exp([0, tau_t w_t / 2]) step by step."""
+    rng = np.random.default_rng(n)
+    ts = np.concatenate([[5.0], 5.0 + np.cumsum(rng.uniform(0.006, 0.014, n - 1))])
+    gyro = rng.normal(scale=2.0, size=(n, 3))
+    q0 = quat.normalize(rng.normal(size=4))
+    ref = np.empty((n, 4))
+    ref[0] = q0
+    for t in range(n - 1):
+        ref[t + 1] = quat.multiply(ref[t], quat.from_rotvec((ts[t + 1] - ts[t]) * gyro[t]))
+    got = integrate(ImuSamples("seq", ts, gyro, np.zeros((n, 3))), q0)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    # the last gyro sample starts no interval: changing it changes nothing
+    gyro2 = gyro.copy()
+    gyro2[-1] += 10.0
+    np.testing.assert_array_equal(integrate(ImuSamples("seq", ts, gyro2, np.zeros((n, 3))), q0),
+                                  got)
