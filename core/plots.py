@@ -113,14 +113,18 @@ def plot_cost(
     """Cost per iteration, log y: the total and each weighted term (``terms`` name -> values)."""
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     c = np.asarray(cost_history, dtype=np.float64)
-    ax.semilogy(np.arange(c.shape[0]), c, "-", lw=1.5, label="total")
-    for name, values in (terms or {}).items():
-        v = np.asarray(values, dtype=np.float64)
-        ax.semilogy(np.arange(v.shape[0]), v, "--", lw=1.0, label=name)
     ax.set_xlabel("iteration")
     ax.set_ylabel("cost")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if not np.any(np.isfinite(c) & (c > 0)):
+        ax.text(0.5, 0.5, "this method has no cost function", ha="center", va="center",
+                transform=ax.transAxes)
+    else:
+        ax.semilogy(np.arange(c.shape[0]), c, "-", lw=1.5, label="total")
+        for name, values in (terms or {}).items():
+            v = np.asarray(values, dtype=np.float64)
+            ax.semilogy(np.arange(v.shape[0]), v, "--", lw=1.0, label=name)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
     return fig
