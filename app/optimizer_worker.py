@@ -21,8 +21,12 @@ import numpy as np
 
 from core.data import ImuSamples
 
-#: Iterations per ``run`` call: the GUI follows the estimate at this granularity.
+#: Iterations per ``run`` call: learning-rate changes and Pause act at this granularity.
 DEFAULT_CHUNK = 10
+
+#: Seconds between two published snapshots while running (the estimate is shown live, but
+#: copying the trajectory and the cost history after every fast chunk would be wasted work).
+PUBLISH_INTERVAL = 0.1
 
 
 def record_get(rec: Any, *names: str, default: Any = None) -> Any:
@@ -101,6 +105,7 @@ class OptimizerWorker:
         self._running = False
         self._closed = False
         self._lr_changes: list[tuple[int, float]] = []
+        self._last_publish = 0.0
         self.snapshot = OptimizerSnapshot()
         self.compile_seconds: float | None = None
         self._thread = threading.Thread(target=self._loop, name="optimizer", daemon=True)
@@ -286,6 +291,16 @@ class OptimizerWorker:
             self._after_chunk(opt, n)
 
     def _after_chunk(self, opt: Any, n: int) -> None:
+        with self._lock:
+            if opt is not self._opt:
+                return
+            self._remaining = max(0, self._remaining - n)
+            ending = (self._remaining == 0 or not self._running or bool(opt.diverged)
+                      or bool(getattr(opt, "converged", False)))
+            now = time.monotonic()
+            if not ending and now - self._last_publish < PUBLISH_INTERVAL:
+                return  # fast chunks: publish ~10 times a second, not after every chunk
+            self._last_publish = now
         try:
             traj, history = opt.snapshot()
             traj = np.asarray(traj, dtype=np.float64)
@@ -295,7 +310,6 @@ class OptimizerWorker:
             if opt is not self._opt:  # reset meanwhile
                 return
             it = int(record_get(history[-1], "iteration")) if history else 0
-            self._remaining = max(0, self._remaining - n)
             last_total = float(record_get(history[-1], "total")) if history else 0.0
             finite = traj is not None and bool(np.isfinite(traj).all())
             diverged = bool(opt.diverged) or not finite or not np.isfinite(last_total)

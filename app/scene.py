@@ -107,8 +107,8 @@ class SceneView:
             return
         self.frustum.visible = True
         if index != self.frame_index:
-            self.frame_index = index
             self.frustum.image = np.ascontiguousarray(frame)
+            self.frame_index = index  # after the image: readers see a consistent pair
 
     def set_camera_fov(self, hfov_deg: float, vfov_deg: float) -> None:
         self.frustum.fov = float(np.radians(vfov_deg))
