@@ -11,8 +11,10 @@ the worker and keeps the last finite trajectory as the estimate.
 
 from __future__ import annotations
 
+import atexit
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,6 +29,30 @@ DEFAULT_CHUNK = 10
 #: Seconds between two published snapshots while running (the estimate is shown live, but
 #: copying the trajectory and the cost history after every fast chunk would be wasted work).
 PUBLISH_INTERVAL = 0.1
+
+_LIVE_WORKERS: weakref.WeakSet[OptimizerWorker] = weakref.WeakSet()
+_AT_EXIT_REGISTERED = False
+
+
+def _join_workers_at_exit() -> None:
+    """Make sure no worker thread is inside a JAX compilation when Python finalises.
+
+    A daemon thread that leaves XLA during interpreter finalisation aborts the whole process
+    ("terminate called ... exception not rethrown", exit status 134), e.g. a dataset switch
+    or a test that ends while the previous optimiser still compiles. Registered after JAX is
+    imported, so it runs before JAX's own exit handlers (atexit is last-in, first-out).
+    """
+    global _AT_EXIT_REGISTERED
+    if _AT_EXIT_REGISTERED:
+        return
+    _AT_EXIT_REGISTERED = True
+
+    def join_all() -> None:
+        for w in list(_LIVE_WORKERS):
+            w.close()
+            w.join(60.0)
+
+    atexit.register(join_all)
 
 
 def record_get(rec: Any, *names: str, default: Any = None) -> Any:
@@ -110,6 +136,7 @@ class OptimizerWorker:
         self.compile_seconds: float | None = None
         self._thread = threading.Thread(target=self._loop, name="optimizer", daemon=True)
         self._thread.start()
+        _LIVE_WORKERS.add(self)
 
     # ----------------------------------------------------------------- public (GUI thread)
     def warm_up(self) -> None:
@@ -212,6 +239,8 @@ class OptimizerWorker:
 
     def _build(self) -> Any:
         from core.optimizer import PGDConfig, PGDOptimizer
+
+        _join_workers_at_exit()
 
         cfg = self._make_config(PGDConfig)
         t = time.perf_counter()
