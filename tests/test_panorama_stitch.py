@@ -232,3 +232,18 @@ def test_iter_frames_course_layout_is_exact_and_blocked():
     stack = np.ascontiguousarray(view)
     k, f = next(iter_frames(stack))
     assert np.shares_memory(f, stack)
+
+
+@pytest.mark.parametrize("blend", ["last", "mean"])
+def test_prefetching_stitch_equals_serial_adds(world, blend):
+    R = _sweep(50)
+    frames = render_camera_frames(world, R, rng=2)
+    cam = Camera("mem", np.arange(50) * 0.1, frames)
+    ori = frame_orientations(cam.ts, cam.ts, Q.from_matrix(R))
+    a = Stitcher(Equirectangular(1920), blend=blend)
+    rep = stitch(a, cam, ori, prefetch=True)
+    b = Stitcher(Equirectangular(1920), blend=blend)
+    for f, r in zip(frames, ori.R, strict=True):
+        b.add(f, r)
+    assert rep.frames_used == 50
+    np.testing.assert_array_equal(a.image(), b.image())

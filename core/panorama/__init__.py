@@ -6,7 +6,7 @@ The camera looks along body +x, image right = body -y, image up = body +z. Panor
 centre, up at row 0). See ``docs/panorama.md``.
 """
 
-from .camera import AngularCamera, Camera, PinholeCamera, make_camera
+from .camera import AngularCamera, CameraModel, PinholeCamera, make_camera
 from .consistency import OverlapResult, overlap_error
 from .pipeline import FrameOrientations, StitchReport, frame_orientations, iter_frames, stitch
 from .projection import Cylindrical, Equirectangular, Projection, make_projection
@@ -24,7 +24,7 @@ __all__ = [
     "iter_frames",
     "overlap_error",
     "stitch",
-    "Camera",
+    "CameraModel",
     "Cylindrical",
     "Equirectangular",
     "PinholeCamera",

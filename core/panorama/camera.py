@@ -189,7 +189,9 @@ class AngularCamera:
         return _tent(self.width, self.height)
 
 
-Camera = PinholeCamera | AngularCamera
+CameraModel = PinholeCamera | AngularCamera
+#: alias used inside this package
+Camera = CameraModel
 
 
 def _tent(width: int, height: int) -> np.ndarray:

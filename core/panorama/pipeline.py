@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -133,8 +134,8 @@ class StitchReport:
 
 def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
            progress: bool = False,
-           on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None
-           ) -> StitchReport:
+           on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
+           prefetch: bool = True) -> StitchReport:
     """Add every frame with an orientation to ``stitcher`` (in time order).
 
     Args:
@@ -143,6 +144,7 @@ def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
         orientations: per-frame rotations from :func:`frame_orientations`.
         progress: show a tqdm progress bar.
         on_frame: optional callback ``(k, frame, R)`` after each added frame.
+        prefetch: prepare the next frame's geometry on a helper thread (same result).
     """
     if orientations.R.shape[0] != len(camera):
         raise DataError(camera.source, f"{len(camera)} frames but {orientations.R.shape[0]} "
@@ -156,15 +158,30 @@ def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
     outside0 = stitcher.frames_outside
     added = 0
     t0 = time.perf_counter()
+    # The geometry of frame k+1 (footprint, maps) is prepared on a helper thread while frame k
+    # is sampled on this one (numpy and cv2 release the GIL in their loops); two map slots.
+    pool = ThreadPoolExecutor(1, thread_name_prefix="stitch-prepare") if prefetch else None
     try:
-        for k, frame in iter_frames(camera.frames, idx):
-            if stitcher.add(frame, orientations.R[k]):
+        pending = None
+        if pool is not None and idx.size:
+            pending = pool.submit(stitcher.prepare, orientations.R[idx[0]], 0)
+        for n, (k, frame) in enumerate(iter_frames(camera.frames, idx)):
+            if pool is not None:
+                prepared = pending.result()
+                if n + 1 < idx.size:
+                    pending = pool.submit(stitcher.prepare, orientations.R[idx[n + 1]],
+                                          (n + 1) % 2)
+            else:
+                prepared = stitcher.prepare(orientations.R[k])
+            if stitcher.add_prepared(frame, prepared):
                 added += 1
             if on_frame is not None:
                 on_frame(k, frame, orientations.R[k])
             if bar is not None:
                 bar.update(1)
     finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
     seconds = time.perf_counter() - t0

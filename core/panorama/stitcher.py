@@ -57,6 +57,14 @@ class Box:
     c1: int
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """The geometry of one frame: ``[(box, map)]``, ``map`` (h, w, 2) float32 frame coordinates
+    for the box's panorama pixels (see :meth:`Stitcher.prepare`)."""
+
+    parts: list[tuple[Box, np.ndarray]]
+
+
 class Stitcher:
     """Incremental stitcher: ``add(frame, R)``, ``image()``, ``coverage``, ``preview()``.
 
@@ -141,28 +149,41 @@ class Stitcher:
         Returns False if the frame's footprint lies outside the projection (e.g. a cylindrical
         panorama and a camera looking straight up); such frames count in ``frames_outside``.
         """
-        frame = self._check(frame, R)
-        boxes = self.footprint(R)
-        if not boxes:
+        return self.add_prepared(frame, self.prepare(R))
+
+    def prepare(self, R: np.ndarray, slot: int = 0) -> Prepared:
+        """The geometry of one frame (footprint boxes and remap maps) without touching the
+        panorama, for :meth:`add_prepared`. Thread-safe with respect to ``add_prepared`` on
+        another thread as long as the two use different ``slot`` numbers (the batch stitch
+        prepares frame k+1 on a helper thread while frame k is sampled)."""
+        R = _check_rotation(R)
+        Rt = R.T
+        parts = [(bx, self.maps(Rt, bx, f"map{slot}.{i}"))
+                 for i, bx in enumerate(self.footprint(R))]
+        return Prepared(parts)
+
+    def add_prepared(self, frame: np.ndarray, prepared: Prepared) -> bool:
+        """:meth:`add` with the geometry from :meth:`prepare`."""
+        frame = self._check(frame)
+        if not prepared.parts:
             self.frames_outside += 1
             return False
-        Rt = np.asarray(R, dtype=np.float64).T
         if self.blend == "last":
             cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
-            for bx in boxes:
+            for bx, m in prepared.parts:
                 # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
                 # fringe around the frame cv2 blends the frame with the existing panorama
                 # (antialiased edges; over empty panorama this gives premultiplied colour with
                 # partial alpha, which image() converts to straight alpha).
-                cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR,
+                cv2.remap(self._src, m, None, cv2.INTER_LINEAR,
                           dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
                           borderMode=cv2.BORDER_TRANSPARENT)
         else:
             cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             np.multiply(self._src, self._weight4, out=self._srcf)
-            for bx in boxes:
+            for bx, m in prepared.parts:
                 warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
-                cv2.remap(self._srcf, self.maps(Rt, bx), None, cv2.INTER_LINEAR, dst=warped,
+                cv2.remap(self._srcf, m, None, cv2.INTER_LINEAR, dst=warped,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
                 view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
                 cv2.add(view, warped, dst=view)
@@ -182,21 +203,18 @@ class Stitcher:
         out = []
         for bx in self.footprint(R):
             dst = np.zeros((bx.r1 - bx.r0, bx.c1 - bx.c0, 4), dtype=np.uint8)
-            cv2.remap(self._src, self.maps(Rt, bx), None, cv2.INTER_LINEAR, dst=dst,
+            cv2.remap(self._src, self.maps(Rt, bx, "warpmap"), None, cv2.INTER_LINEAR, dst=dst,
                       borderMode=cv2.BORDER_TRANSPARENT)
             out.append((bx, dst))
         return out
 
-    def _check(self, frame: np.ndarray, R: np.ndarray) -> np.ndarray:
+    def _check(self, frame: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         h, w = self.camera.height, self.camera.width
         if frame.shape != (h, w, 3) or frame.dtype != np.uint8:
             raise DataError("frame", f"expected ({h}, {w}, 3) uint8 for the camera model, got "
                             f"{frame.shape} {frame.dtype}")
-        if np.shape(R) != (3, 3) or not np.all(np.isfinite(R)):
-            raise DataError("rotation", f"expected a finite (3, 3) matrix, got {np.shape(R)}")
-        Rf = np.asarray(R, dtype=np.float64)
-        if np.abs(Rf.T @ Rf - np.eye(3)).max() > 1e-3 or np.linalg.det(Rf) <= 0:
-            raise DataError("rotation", "not a rotation matrix (R^T R != I or det R <= 0)")
+        if R is not None:
+            _check_rotation(R)
         if not frame.flags.c_contiguous:
             frame = np.ascontiguousarray(frame)  # one frame, never the whole stack
         return frame
@@ -266,7 +284,7 @@ class Stitcher:
             u, v = float(uu), float(vv)
         return -1.0 <= u <= cam.width and -1.0 <= v <= cam.height
 
-    def maps(self, Rt: np.ndarray, bx: Box) -> np.ndarray:
+    def maps(self, Rt: np.ndarray, bx: Box, buffer: str = "map") -> np.ndarray:
         """``cv2.remap`` map ``(r1-r0, c1-c0, 2)`` float32 of frame (column, row) for a box.
 
         ``Rt`` is ``R^T`` (world -> body). The camera projection is evaluated exactly on a
@@ -317,8 +335,8 @@ class Stitcher:
         if any_bad:
             uv[bad] = _SENTINEL
         if S == 1:
-            return uv[dr:dr + hh, dc:dc + ww]
-        buf = self._buffer("map", (jr * S, jc * S, 2))
+            return uv[dr:dr + hh, dc:dc + ww]  # a fresh array: no shared buffer
+        buf = self._buffer(buffer, (jr * S, jc * S, 2))
         cv2.resize(uv, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
         return buf[dr:dr + hh, dc:dc + ww]
 
@@ -362,6 +380,16 @@ class Stitcher:
             return _unpremultiply_fringe(small)
         acc = cv2.resize(self._acc, (w, h), interpolation=cv2.INTER_AREA)
         return _resolve_mean(acc)
+
+
+def _check_rotation(R: np.ndarray) -> np.ndarray:
+    """``R`` as float64 (3, 3); DataError unless finite and a rotation (R^T R = I, det 1)."""
+    if np.shape(R) != (3, 3) or not np.all(np.isfinite(R)):
+        raise DataError("rotation", f"expected a finite (3, 3) matrix, got {np.shape(R)}")
+    Rf = np.asarray(R, dtype=np.float64)
+    if np.abs(Rf.T @ Rf - np.eye(3)).max() > 1e-3 or np.linalg.det(Rf) <= 0:
+        raise DataError("rotation", "not a rotation matrix (R^T R != I or det R <= 0)")
+    return Rf
 
 
 def _unpremultiply_fringe(rgba: np.ndarray) -> np.ndarray:
