@@ -9,6 +9,7 @@ Runs ``imu-panorama compare`` once per data source and writes
 Usage (about 10-15 minutes on 2 cores, most of it the BROAD trials)::
 
     PYTHONPATH=. python benchmarks/bench_compare.py [--shared ../shared/data] [--only ece276a]
+    PYTHONPATH=. python benchmarks/bench_compare.py --from-json   # rebuild docs only
 """
 
 from __future__ import annotations
@@ -65,23 +66,34 @@ def main() -> int:
         "IMU_PANORAMA_SHARED_DATA", ROOT.parent / "shared" / "data")))
     parser.add_argument("--only", choices=["ece276a", "broad"], default=None)
     parser.add_argument("--methods", nargs="+", default=None)
+    parser.add_argument("--results", type=Path, default=ROOT / "benchmarks" / "results",
+                        help="where the command's own md/json go")
+    parser.add_argument("--from-json", action="store_true",
+                        help="only rebuild docs/benchmarks.md and the charts from the JSON "
+                             "results of an earlier run")
     args = parser.parse_args()
 
+    from app.cli.compare import bar_chart, markdown, rows_from_json
     from app.cli.main import main as cli
 
-    results = ROOT / "benchmarks" / "results"
+    results = args.results
     results.mkdir(parents=True, exist_ok=True)
     (ROOT / "docs" / "img").mkdir(parents=True, exist_ok=True)
     sections = []
     for source in ("ece276a", "broad"):
         md = results / f"compare_{source}.md"
-        if args.only is None or args.only == source:
+        js = results / f"compare_{source}.json"
+        if args.from_json and js.exists():
+            rows, notes = rows_from_json(js.read_text())
+            md.write_text(markdown(rows, notes))
+            (ROOT / "docs" / "img" / f"compare_{source}.png").write_bytes(bar_chart(rows))
+        elif args.only is None or args.only == source:
             data = args.shared / source
             if not data.is_dir():
                 print(f"skipping {source}: {data} not found", file=sys.stderr)
                 continue
             argv = ["compare", "--data", str(data), "--out", str(md),
-                    "--json", str(results / f"compare_{source}.json"),
+                    "--json", str(js),
                     "--plot", str(ROOT / "docs" / "img" / f"compare_{source}.png"),
                     "--force", "--quiet"]
             if args.methods:
@@ -91,7 +103,10 @@ def main() -> int:
                 return status
         if md.exists():
             body = md.read_text().split("\n", 1)[1]  # drop the command's own title
-            sections.append(f"## {source}\n\n![{source}](img/compare_{source}.png)\n{body}")
+            body = body.replace("\n### ", "\n#### ").replace("\n## ", "\n### ")
+            title = {"ece276a": "ECE276A sets (vs VICON)",
+                     "broad": "BROAD trials (official metrics, 6-D)"}[source]
+            sections.append(f"## {title}\n\n![{source}](img/compare_{source}.png)\n{body}")
     (ROOT / "docs" / "benchmarks.md").write_text(INTRO + "\n".join(sections))
     return 0
 

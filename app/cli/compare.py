@@ -313,14 +313,15 @@ def markdown(rows: list[Row], notes: list[str]) -> str:
         cols = _columns(kind)
         n = int(next(iter(per.values()))["n_sets"])
         what = "BROAD trials" if kind == "broad" else "sets with VICON"
-        lines += [f"## {source}: mean over {n} {what}", ""]
+        label = Path(source).name or source
+        lines += [f"## {label}: mean over {n} {what}", ""]
         lines += _table(cols, [(m, v) for m, v in per.items()])
         set_names = list(dict.fromkeys(r.set for r in rows if r.source == source
                                        and r.kind == kind))
         for s in set_names:
             sel = [(r.method, r.metrics) for r in rows
                    if r.source == source and r.kind == kind and r.set == s]
-            lines += [f"### {source}: set {s}", ""]
+            lines += [f"### {label}: set {s}", ""]
             lines += _table(cols, sel)
     no_ref = sorted({r.set for r in rows if r.kind == "none"})
     if no_ref:
@@ -348,6 +349,14 @@ def to_json(rows: list[Row], notes: list[str]) -> str:
                   for (s, k), per in means(rows).items() for m, v in per.items()],
     }
     return json.dumps(doc, indent=2, allow_nan=False, default=float) + "\n"
+
+
+def rows_from_json(text: str) -> tuple[list[Row], list[str]]:
+    """Inverse of :func:`to_json` (rows and the extra notes), to rebuild tables / charts."""
+    doc = json.loads(text)
+    rows = [Row(r["source"], r["kind"], r["set"], r["method"], dict(r["metrics"]))
+            for r in doc["rows"]]
+    return rows, [n for n in doc.get("notes", []) if n not in (YAW_NOTE, HEADING_NOTE)]
 
 
 def bar_chart(rows: list[Row]) -> bytes:
