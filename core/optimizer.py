@@ -130,10 +130,14 @@ def _chunk_function(cost: SeedCost, gradient: str, chunk: int, n: int,
         def body(i: Any, carry: tuple[Any, Any]) -> tuple[Any, Any]:
             Qc, h = carry
             vals, g = cost.value_and_grad(Qc, inputs, weights, gradient=gradient)
-            un = jnp.stack([Qc[k, 1:n] - lr * g[k] for k in range(4)])
-            un = jax.lax.optimization_barrier(un)  # materialise before normalising
-            inv = jax.lax.rsqrt(jnp.sum(un * un, axis=0, keepdims=True))
-            return Qc.at[:, 1:n].set(un * inv), h.at[i].set(vals)
+            # Component-wise (no stack/concatenate in a fusion: XLA would not vectorise it);
+            # materialise the unnormalised update before normalising, then write the rows in
+            # place (q_0, column 0, is never written).
+            un = jax.lax.optimization_barrier(tuple(Qc[k, 1:n] - lr * g[k] for k in range(4)))
+            inv = jax.lax.rsqrt(un[0] * un[0] + un[1] * un[1] + un[2] * un[2] + un[3] * un[3])
+            for k in range(4):
+                Qc = Qc.at[k, 1:n].set(un[k] * inv)
+            return Qc, h.at[i].set(vals)
 
         Q, hist = jax.lax.fori_loop(0, n_iter, body, (Q, hist))
         if gradient == "analytic":  # same value definitions as inside the loop
