@@ -304,6 +304,8 @@ class OptimizerWorker:
                         self._opt.set_learning_rate(self._config["learning_rate"])
                         if self.snapshot.status == "compiling":
                             self._publish_locked(status="running", message="running")
+                        elif self.snapshot.status == "idle":
+                            self._publish_locked(message="ready: press Run")
                 continue
             with self._lock:
                 if not self._running or self._opt is None:

@@ -228,11 +228,18 @@ def serve(data_dir: str | Path | None = None, host: str = "127.0.0.1", port: int
     if host in ("0.0.0.0", "::"):
         print_fn("imu-panorama: warning: listening on all interfaces; anyone who can reach "
                  "this machine can open the app and upload files")
+    def _terminate(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    import signal
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
         pass
     finally:
+        signal.signal(signal.SIGTERM, previous)
         app.stop()
     return 0

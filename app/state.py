@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -114,6 +115,14 @@ class AppState:
         return loaded
 
     def _load_camera(self, ds: Dataset, loader: Callable[[], Camera | None]) -> None:
+        # Let the JIT warm-up have the CPU first (2 cores): the optimiser is what makes the
+        # page usable, the camera only fills the panorama.
+        end = time.monotonic() + 30.0
+        while time.monotonic() < end and self.dataset is ds:
+            opt = self.optimizer
+            if opt is None or opt.compile_seconds is not None or opt.snapshot.status == "error":
+                break
+            time.sleep(0.1)
         try:
             cam = loader()
         except Exception as err:  # report; the dataset stays usable without a camera
