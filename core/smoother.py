@@ -41,9 +41,10 @@ are block tridiagonal: they are stored in LAPACK lower banded form (``9 T`` rows
 memory per iteration. The near-constant bias is a slow random walk instead of single global
 variables, which keeps the matrix banded (no arrowhead / Schur complement needed).
 
-Initialisation: plain gyro integration from ``q_0`` (the caller's, usually
-:func:`core.initial.initial_orientation`: tilt from the accelerometer over the static start),
-zero velocity and zero bias (the calibration already removed the static-start gyro mean).
+Initialisation: plain gyro integration (:func:`core.integration.integrate`) from ``q_0`` (the
+caller's, usually :func:`core.initial.initial_orientation`: tilt from the accelerometer over
+the static start), zero velocity and zero bias (the calibration already removed the
+static-start gyro mean).
 
 Units: seconds, rad/s, accelerations in g (``+1 g`` on the up axis at rest), velocities in m/s.
 """
@@ -108,7 +109,9 @@ class SmootherParams:
             on the course sets (100 Hz) by < 0.01 deg.
         yaw_prior_std: std of the heading gauge prior on the first sample, rad. Default 1e-3.
         max_iterations: Gauss-Newton iterations at most. Default 10.
-        tol: stop when the relative cost decrease of an iteration is below this. Default 1e-6.
+        tol: stop when the relative cost decrease of an iteration is below this. Default 1e-4
+            (the tilt has converged after 2-4 iterations; smaller values only let the
+            unobservable heading creep for more iterations).
     """
 
     gyro_noise: float = 0.03
@@ -124,7 +127,7 @@ class SmootherParams:
     gyro_delay: float = 0.0035
     yaw_prior_std: float = 1e-3
     max_iterations: int = 10
-    tol: float = 1e-6
+    tol: float = 1e-4
 
     def validate(self) -> None:
         """Raise :class:`DataError` on a non-positive noise value or iteration count."""
@@ -418,20 +421,6 @@ def _retract(st: SmootherState, dx: np.ndarray, step: float) -> SmootherState:
     )
 
 
-def integrate_gyro(samples: ImuSamples, q0: np.ndarray) -> np.ndarray:
-    """Plain integration ``q_{t+1} = q_t o exp([0, tau_t w_t / 2])`` from ``q0``, (T, 4).
-
-    The ordered product of the step rotations is a prefix scan (Hillis-Steele, log2(T) rounds
-    of vectorised quaternion products, renormalised), fast for long recordings."""
-    dq = quat.from_rotvec(np.diff(samples.ts)[:, None] * samples.gyro[:-1])
-    pref = np.concatenate([quat.normalize(np.asarray(q0, dtype=np.float64))[None], dq])
-    k = 1
-    while k < pref.shape[0]:
-        pref[k:] = quat.normalize(quat.multiply(pref[:-k], pref[k:]))
-        k *= 2
-    return pref
-
-
 class Smoother:
     """Gauss-Newton smoother; step-wise like the PGD optimizer (``run(n)``, ``trajectory``).
 
@@ -455,7 +444,12 @@ class Smoother:
             raise DataError(samples.source, "timestamps must be strictly increasing")
         q0 = quat.normalize(np.asarray(q0, dtype=np.float64))
         self._pb = _build_problem(samples, q0, self.params)
-        qi = integrate_gyro(samples, q0) if q_init is None else quat.normalize(q_init)
+        if q_init is None:
+            from core.integration import integrate
+
+            qi = np.asarray(integrate(samples, q0), dtype=np.float64)
+        else:
+            qi = quat.normalize(np.asarray(q_init, dtype=np.float64))
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self.cost_history: list[float] = [_cost(self._pb, self.state, self.params)]

@@ -11,6 +11,7 @@ from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError
 from core.initial import initial_orientation
+from core.integration import integrate
 from core.smoother import (
     BLOCK,
     Smoother,
@@ -20,7 +21,6 @@ from core.smoother import (
     _cost,
     _normal_equations,
     _retract,
-    integrate_gyro,
     smooth,
     solve_block_tridiagonal,
     to_banded,
@@ -118,16 +118,6 @@ def test_gauss_newton_matrix_matches_hessian_at_zero_residual() -> None:
     np.testing.assert_allclose(H, num, rtol=1e-4, atol=1e-4 * np.abs(H).max())
 
 
-def test_integrate_gyro_prefix_scan_matches_loop() -> None:
-    m = make_motion(duration=3.0, rate_hz=100.0, seed=2, jitter=0.4)
-    q = integrate_gyro(m.samples, m.truth[0])
-    ref = [m.truth[0]]
-    for t in range(len(m.samples) - 1):
-        tau = m.samples.ts[t + 1] - m.samples.ts[t]
-        ref.append(quat.multiply(ref[-1], quat.from_rotvec(tau * m.samples.gyro[t])))
-    assert np.degrees(quat.angle_between(q, np.array(ref))).max() < 1e-4
-
-
 def _pgd_tilt(samples: ImuSamples, truth: np.ndarray) -> float:
     pytest.importorskip("core.optimizer", reason="core.optimizer (PGD) not available yet")
     from core.estimators import estimate
@@ -142,7 +132,7 @@ def test_beats_integration_and_pgd_on_noisy_biased_motion() -> None:
     q0 = initial_orientation(m.samples)
     res = smooth(m.samples, q0)
     e_s = float(np.mean(tilt_error_deg(res.quat, m.truth)))
-    e_i = float(np.mean(tilt_error_deg(integrate_gyro(m.samples, q0), m.truth)))
+    e_i = float(np.mean(tilt_error_deg(integrate(m.samples, q0), m.truth)))
     assert e_s < 0.8, e_s
     assert e_s < 0.25 * e_i, (e_s, e_i)
     assert res.iterations <= 10
