@@ -18,7 +18,9 @@ one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
 
       r_m = Log( Exp(tau_t (w_t - bg_t))^T R_t^T R_{t+1} ),     std = gyro_noise * sqrt(tau_t)
 
-  down-weighted by ``saturated_weight`` on steps where a gyro channel is clipped.
+  down-weighted by ``saturated_weight`` on steps where a gyro channel is clipped or stuck
+  (``ImuSamples.gyro_saturated``), where the reading is also replaced by the rate interpolated
+  across the run (``fill_saturated``).
 * velocity (accelerometer; gravity information that survives linear accelerations)::
 
       r_v = v_{t+1} - v_t - tau_t g0 (R_t a_t - e3),        std = acc_noise * sqrt(tau_t)
@@ -93,6 +95,10 @@ class SmootherParams:
         gyro_bias_std: prior std of the initial gyro bias (after calibration removed the
             static-start mean), rad/s. Default 0.003.
         huber_k: Huber threshold of the velocity residual, in standard deviations. Default 3.
+            With the default (inflated) noise densities it is rarely reached on the shared
+            sets (1.5, 3 and 100 give the same roll/pitch): robustness to tapping and
+            vibration comes mostly from the velocity formulation (a shock integrates to a
+            small velocity change); the Huber loss guards against gross outliers.
         saturated_weight: factor on the motion-residual information of steps where a gyro
             channel is saturated or stuck (the measured rate is wrong there). Default 1e-2.
         fill_saturated: replace the gyro reading of saturated / stuck samples by the rate
