@@ -247,3 +247,19 @@ def test_prefetching_stitch_equals_serial_adds(world, blend):
         b.add(f, r)
     assert rep.frames_used == 50
     np.testing.assert_array_equal(a.image(), b.image())
+
+
+def test_frame_reader_random_access():
+    from core.panorama import FrameReader
+
+    rng = np.random.default_rng(1)
+    store = rng.integers(0, 255, (12, 16, 3, 100), dtype=np.uint8)
+    view = np.moveaxis(store, -1, 0)
+    reader = FrameReader(view, block=16)
+    for k in (0, 1, 15, 16, 99, 40, 3):  # in order, across blocks and backwards
+        f = reader[k]
+        assert f.flags.c_contiguous
+        np.testing.assert_array_equal(f, view[k])
+    with pytest.raises(IndexError):
+        reader[100]
+    assert len(reader) == 100

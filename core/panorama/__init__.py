@@ -8,7 +8,14 @@ centre, up at row 0). See ``docs/panorama.md``.
 
 from .camera import AngularCamera, CameraModel, PinholeCamera, make_camera
 from .consistency import OverlapResult, overlap_error
-from .pipeline import FrameOrientations, StitchReport, frame_orientations, iter_frames, stitch
+from .pipeline import (
+    FrameOrientations,
+    FrameReader,
+    StitchReport,
+    frame_orientations,
+    iter_frames,
+    stitch,
+)
 from .projection import Cylindrical, Equirectangular, Projection, make_projection
 from .render import render_camera_frames, render_view
 from .stitcher import BLENDS, Stitcher
@@ -17,6 +24,7 @@ __all__ = [
     "AngularCamera",
     "BLENDS",
     "FrameOrientations",
+    "FrameReader",
     "OverlapResult",
     "StitchReport",
     "Stitcher",

@@ -75,37 +75,59 @@ def rotations_from_matrices(cam_ts: np.ndarray, ref_ts: np.ndarray,
     return frame_orientations(cam_ts, ref_ts, quat.from_matrix(ref_rots))
 
 
+class FrameReader:
+    """Random access to frames as C-contiguous ``(H, W, 3)`` arrays, cheap in time order.
+
+    For the course's ``(H, W, 3, K)`` layout (seen as a ``(K, H, W, 3)`` view) the block of
+    ``block`` frames containing the requested one is transposed once and kept (one block of
+    memory), so reading frames in order costs one sequential pass over the stack instead of
+    a strided gather per frame. Other layouts are returned as they are (copied only if not
+    contiguous). ``reader[k]`` is valid until the next access to another block.
+    """
+
+    def __init__(self, frames: np.ndarray, block: int = FRAME_BLOCK) -> None:
+        if frames.ndim != 4 or frames.shape[3] != 3:
+            raise DataError("frames", f"expected (K, H, W, 3), got {frames.shape}")
+        self.frames = frames
+        self.block = int(block)
+        K = frames.shape[0]
+        course = np.moveaxis(frames, 0, -1)  # (H, W, 3, K)
+        self._transposed = K > 1 and not frames[0].flags.c_contiguous and \
+            course.flags.c_contiguous
+        self._flat = course.reshape(-1, K) if self._transposed else None
+        self._start = -1
+        self._blk: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        k = int(k)
+        if not 0 <= k < len(self):
+            raise IndexError(k)
+        if not self._transposed:
+            f = self.frames[k]
+            return f if f.flags.c_contiguous else np.ascontiguousarray(f)
+        if self._blk is None or not self._start <= k < self._start + self._blk.shape[0]:
+            self._start = k
+            stop = min(k + self.block, len(self))
+            self._blk = cv2.transpose(self._flat[:, k:stop])  # (stop-k, H*W*3)
+        return self._blk[k - self._start].reshape(self.frames.shape[1:])
+
+
 def iter_frames(frames: np.ndarray, indices: np.ndarray | None = None,
                 block: int = FRAME_BLOCK) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(k, frame)`` with ``frame`` a C-contiguous ``(H, W, 3)`` uint8 array.
 
     ``frames`` is ``(K, H, W, 3)``; if it is the course's ``(H, W, 3, K)`` array seen through
     a transposed view, frames are transposed ``block`` at a time (memory: one block), never
-    the whole stack. ``indices`` (increasing) selects frames (default: all).
+    the whole stack (see :class:`FrameReader`). ``indices`` (increasing) selects frames
+    (default: all).
     """
-    if frames.ndim != 4 or frames.shape[3] != 3:
-        raise DataError("frames", f"expected (K, H, W, 3), got {frames.shape}")
-    K = frames.shape[0]
-    idx = np.arange(K) if indices is None else np.asarray(indices, dtype=np.int64)
-    if idx.size == 0:
-        return
-    course = np.moveaxis(frames, 0, -1)  # (H, W, 3, K)
-    if frames[0].flags.c_contiguous or not course.flags.c_contiguous:
-        for k in idx:
-            f = frames[int(k)]
-            yield int(k), (f if f.flags.c_contiguous else np.ascontiguousarray(f))
-        return
-    flat = course.reshape(-1, K)  # (H*W*3, K) view, frame axis contiguous
-    shape = frames.shape[1:]
-    pos = 0
-    while pos < idx.size:
-        start = int(idx[pos])
-        stop = min(start + block, K)
-        sel = idx[pos:][idx[pos:] < stop]
-        blk = cv2.transpose(flat[:, start:stop])  # (stop-start, H*W*3) contiguous
-        for k in sel:
-            yield int(k), blk[int(k) - start].reshape(shape)
-        pos += sel.size
+    reader = FrameReader(frames, block)
+    idx = np.arange(len(reader)) if indices is None else np.asarray(indices, dtype=np.int64)
+    for k in idx:
+        yield int(k), reader[int(k)]
 
 
 @dataclass(frozen=True)
