@@ -109,18 +109,21 @@ def test_player_advances_time_and_loops(state):
 def test_learning_rate_change_during_a_run_is_recorded(state):
     from app.optimizer_worker import record_get
 
-    state.run_optimizer(400, 0.01)
+    state.run_optimizer(100_000, 0.01)  # far more than needed: Pause ends it
     wait_for(lambda: state.snapshot.iteration >= 30, 120.0, "30 iterations")
     state.set_learning_rate(0.02)
     changed_at = state.snapshot.lr_changes[-1][0]
+    assert state.snapshot.status == "running"
+    wait_for(lambda: state.snapshot.iteration >= changed_at + 30, 60.0, "30 more iterations")
+    state.pause_optimizer()
     wait_optimizer_idle(state)
     snap = state.snapshot
-    assert snap.status in ("done", "converged", "paused")
+    assert snap.status == "paused"
     its = [int(record_get(r, "iteration")) for r in snap.history]
     assert its == sorted(its) and len(set(its)) == len(its)
     lrs = {int(record_get(r, "iteration")): float(record_get(r, "learning_rate"))
-           for r in snap.history}
-    assert lrs[its[0]] == pytest.approx(0.01)
+           for r in snap.history[1:]}  # record 0 is the initial cost
+    assert lrs[its[1]] == pytest.approx(0.01)
     assert lrs[its[-1]] == pytest.approx(0.02)
     # it took effect at the next chunk, not retroactively
     assert all(lr == pytest.approx(0.01) for it, lr in lrs.items() if it <= changed_at)
