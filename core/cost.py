@@ -52,7 +52,9 @@ class CostInputs:
     Attributes:
         dq_pad: (4, N) motion increments ``d_t = exp([0, tau_t w_t / 2])`` (wxyz rows) for
             t = 0..N-2, plus an identity column at N-1 (padding; see ``pair_mask``).
-        pair_mask: (N,) 1 for the N-1 real pairs (q_t, q_{t+1}), 0 for the padding pair.
+        pair_mask: (N,) 1 for the N-1 real pairs (q_t, q_{t+1}), 0 for the padding pair (and
+            for any padding samples appended by the optimizer: identity increments, acc =
+            +e_z, which leave identity padding nodes at zero cost and zero gradient).
         acc: (3, N) accelerometer, g, body frame, xyz rows.
         q0: (4,) the fixed first orientation, wxyz, body -> world.
     """
@@ -127,7 +129,8 @@ def motion_residuals(q: Array, inputs: CostInputs) -> Array:
     """
     d = inputs.dq.T
     pred = quat.multiply(q[:-1], d)
-    return 2.0 * quat.log(quat.multiply(quat.inverse(q[1:]), pred))
+    r = 2.0 * quat.log(quat.multiply(quat.inverse(q[1:]), pred))
+    return r * inputs.pair_mask[:-1, None]  # 0 for padding pairs (see CostInputs)
 
 
 GRAVITY_WORLD = (0.0, 0.0, 0.0, 1.0)  #: [0, g] with g = +e_z (1 g, up), wxyz
@@ -233,7 +236,10 @@ def motion_value_and_grad(Q: Array, inputs: CostInputs) -> tuple[Array, Soa]:
     ga = quat.multiply_wxyz(quat.multiply_wxyz(qb, ge), _conj(d))  # pair t -> node t
     gb = quat.multiply_wxyz(p, _conj(ge))  # pair t -> node t+1
     grad = tuple(ga[i][1:n] + gb[i][0 : n - 1] for i in range(4))
-    value = 4.0 * jnp.sum(ratio * ratio * n2 * inputs.pair_mask)
+    # The last pair (into the column after the nodes) enters the gradient but not the value:
+    # for a whole trajectory it is the padding pair (mask 0); for a time block of a longer
+    # one (core.optimizer) it belongs to the next block, which counts it.
+    value = 4.0 * jnp.sum((ratio * ratio * n2 * inputs.pair_mask)[: n - 1])
     return value, grad
 
 

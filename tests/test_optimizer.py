@@ -272,3 +272,19 @@ def test_integration_matches_sequential_loop(n: int) -> None:
     gyro2[-1] += 10.0
     np.testing.assert_array_equal(integrate(ImuSamples("seq", ts, gyro2, np.zeros((n, 3))), q0),
                                   got)
+
+
+def test_time_blocked_iterations_equal_unblocked(rig) -> None:
+    """Long recordings are processed in time blocks (cache locality); same result."""
+    samples, truth = rig
+    whole = PGDOptimizer(samples, truth[0], PGDConfig(iterations=15))
+    blocked = PGDOptimizer(samples, truth[0], PGDConfig(iterations=15, block=64))  # 24 blocks
+    assert blocked._nb > 1 and whole._nb == 1
+    whole.run()
+    blocked.run()
+    assert blocked.trajectory.shape == (len(samples), 4)
+    np.testing.assert_allclose(blocked.trajectory, whole.trajectory, atol=2e-6)
+    for a, b in zip(whole.cost_history, blocked.cost_history, strict=True):
+        assert a.iteration == b.iteration
+        assert b.total == pytest.approx(a.total, rel=1e-4)
+        assert b.terms["motion"] == pytest.approx(a.terms["motion"], rel=1e-3, abs=1e-6)

@@ -129,9 +129,16 @@ def test_numpy_and_jax_agree(p: np.ndarray, q: np.ndarray) -> None:
     args = (p32, q32, 0.1 * q32, unit(p32), q32[:, 1:])  # exp grows like e^w: keep it small
     ref = _all_ops(*args)
     got = _all_ops_jax(*(jnp.asarray(a, jnp.float32) for a in args))
-    for r, g in zip(ref, got, strict=True):
+    # log near -1 (a full turn): the axis is arbitrary there (float32 flushes denormals), so
+    # compare those rows through exp(log p) = p instead
+    full_turn = (p32[:, 0] < 0) & (np.linalg.norm(p32[:, 1:], axis=1) < 1e-3 * np.abs(p32[:, 0]))
+    for i, (r, g) in enumerate(zip(ref, got, strict=True)):
         assert isinstance(g, jax.Array)
-        np.testing.assert_allclose(np.asarray(g), r, rtol=1e-5, atol=2e-5 * max(1, np.abs(r).max()))
+        g = np.asarray(g)
+        if i == 1:
+            np.testing.assert_allclose(quat.exp(g.astype(np.float64)), p32, rtol=1e-4, atol=1e-4)
+            g, r = g[~full_turn], r[~full_turn]
+        np.testing.assert_allclose(g, r, rtol=1e-5, atol=2e-5 * max(1, np.abs(r).max(initial=0)))
     assert isinstance(quat.multiply(p, q), np.ndarray)
 
 
