@@ -132,6 +132,20 @@ def main() -> None:
                   f"{rep.frames_per_second:8.0f} {rep.frames_per_second / base:7.2f} "
                   f"{cpu_fps:7.0f} {mem[0]:6.1f} {mem[1]:6.1f} {rep.coverage:8.3f} "
                   f"{psnr_clean:10.2f} {psnr_noisy:10.2f} {rep2.frames_per_second:10.0f}")
+    # exposure matching on the noisy frames (PSNR also after one global gain: the matched
+    # panorama keeps the first frame's exposure)
+    for blend in ("last", "mean"):
+        st = Stitcher(Equirectangular(args.width), blend=blend, exposure="match")
+        rep = stitch(st, Camera("bench", cam_ts, noisy), ori)
+        img = st.image()
+        gt = _ground_truth(world, st.projection)
+        m = img[..., 3] == 255
+        a = img[..., :3][m].astype(np.float64)
+        g = float((a * gt[m]).sum() / (a * a).sum())
+        fitted = 10 * math.log10(255.0**2 / float(np.mean((g * a - gt[m]) ** 2)))
+        print(f"exposure match, spherical {blend}, noisy frames: PSNR {_psnr(img, gt):.2f} dB, "
+              f"{fitted:.2f} dB after a global gain ({g:.3f}); {rep.frames_per_second:.0f} "
+              "frames/s")
     # a rotation error of a few degrees lowers PSNR clearly
     proj = Equirectangular(args.width)
     gt = _ground_truth(world, proj)

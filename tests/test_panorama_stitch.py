@@ -263,3 +263,24 @@ def test_frame_reader_random_access():
     with pytest.raises(IndexError):
         reader[100]
     assert len(reader) == 100
+
+
+def test_exposure_matching_removes_gain_steps(world):
+    R = _sweep(60)
+    frames = render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+    for k in range(1, 60, 2):  # every other frame 25 % darker
+        frames[k] = (frames[k] * 0.75).astype(np.uint8)
+    psnr = {}
+    for exposure in ("none", "match"):
+        s = Stitcher(Equirectangular(world.shape[1]), exposure=exposure)
+        for f, r in zip(frames, R, strict=True):
+            s.add(f, r)
+        psnr[exposure] = _psnr(s.image(), world)
+        if exposure == "match":
+            g = np.array(s.gains)
+            assert g[0] == 1.0
+            np.testing.assert_allclose(g[1::2], 1 / 0.75, rtol=0.03)
+            np.testing.assert_allclose(g[2::2], 1.0, atol=0.03)
+    assert psnr["match"] > psnr["none"] + 5.0
+    with pytest.raises(ValueError):
+        Stitcher(exposure="auto")

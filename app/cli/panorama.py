@@ -53,6 +53,8 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     p.add_argument("--max-lat", type=float, default=60.0,
                    help="cylindrical vertical extent, degrees above/below the horizon")
     p.add_argument("--blend", choices=("last", "mean"), default="last")
+    p.add_argument("--exposure", choices=("none", "match"), default="none",
+                   help="match each frame's exposure (gain) to the panorama over the overlap")
     p.add_argument("--camera-model", choices=("pinhole", "angular"), default="pinhole")
     p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view, deg")
     p.add_argument("--vfov", type=float, default=45.0, help="vertical field of view, deg")
@@ -189,7 +191,7 @@ def run(args: argparse.Namespace) -> int:
     if ori.n_used == 0:
         raise DataError(cam_data.source, "no camera frame lies inside the trajectory's time "
                         f"range ({traj.ts[0]:.3f}-{traj.ts[-1]:.3f} s); check --time-offset")
-    stitcher = Stitcher(projection, camera, blend=args.blend)
+    stitcher = Stitcher(projection, camera, blend=args.blend, exposure=args.exposure)
     rep = stitch(stitcher, cam_data, ori, progress=not args.quiet)
     png = encode_png(stitcher.image())
     atomic_write_bytes(args.out, png, force=args.force)
@@ -201,6 +203,7 @@ def run(args: argparse.Namespace) -> int:
         "width": projection.width,
         "height": projection.height,
         "blend": args.blend,
+        "exposure": args.exposure,
         "camera_model": args.camera_model,
         "out": str(args.out),
     }

@@ -32,6 +32,7 @@ from .camera import Camera, PinholeCamera
 from .projection import TWO_PI, Equirectangular, Projection
 
 BLENDS = ("last", "mean")
+EXPOSURES = ("none", "match")
 
 #: border samples per image edge used to bound a frame's footprint
 _BORDER_N = 32
@@ -74,15 +75,21 @@ class Stitcher:
             ``(camera.height, camera.width, 3)`` uint8 RGB.
         blend: ``"last"`` (the last frame wins, bilinear sample) or ``"mean"`` (weighted mean,
             weight falls linearly to 0 at the frame border, so seams soften).
+        exposure: ``"none"`` or ``"match"``: scale each frame by the least-squares gain that
+            matches it to the panorama over their overlap (auto-exposure differences; the
+            panorama keeps the first frame's exposure). Costs one extra sampling per frame.
 
     Thread safety: one writer at a time (the app's worker thread); ``image()`` / ``preview()``
     may be called between ``add`` calls from the same thread or under the caller's lock.
     """
 
     def __init__(self, projection: Projection | None = None, camera: Camera | None = None,
-                 blend: str = "last") -> None:
+                 blend: str = "last", exposure: str = "none") -> None:
         if blend not in BLENDS:
             raise ValueError(f"unknown blend {blend!r} (one of {', '.join(BLENDS)})")
+        if exposure not in EXPOSURES:
+            raise ValueError(f"unknown exposure mode {exposure!r} (one of {', '.join(EXPOSURES)})")
+        self.exposure = exposure
         self.projection: Projection = projection if projection is not None else Equirectangular()
         self.camera: Camera = camera if camera is not None else PinholeCamera()
         self.blend = blend
@@ -125,6 +132,8 @@ class Stitcher:
             self._acc = np.zeros((self.height, self.width, 4), dtype=np.float32)
         self.frames_added = 0
         self.frames_outside = 0
+        #: per added frame, the exposure gain applied (1 without exposure matching)
+        self.gains: list[float] = []
         self._coverage: float | None = 0.0
 
     @property
@@ -168,8 +177,17 @@ class Stitcher:
         if not prepared.parts:
             self.frames_outside += 1
             return False
+        cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
+        g = 1.0
+        if self.exposure == "match" and self.frames_added:
+            g = self._match_gain(prepared)
+            if g != 1.0:
+                lut = np.empty((1, 256, 4), np.uint8)
+                lut[0, :, :3] = np.clip(np.arange(256) * g + 0.5, 0, 255)[:, None]
+                lut[0, :, 3] = np.arange(256)
+                cv2.LUT(self._src, lut, dst=self._src)
+        self.gains.append(g)
         if self.blend == "last":
-            cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             for bx, m in prepared.parts:
                 # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
                 # fringe around the frame cv2 blends the frame with the existing panorama
@@ -179,7 +197,6 @@ class Stitcher:
                           dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
                           borderMode=cv2.BORDER_TRANSPARENT)
         else:
-            cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
             np.multiply(self._src, self._weight4, out=self._srcf)
             for bx, m in prepared.parts:
                 warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
@@ -190,6 +207,34 @@ class Stitcher:
         self.frames_added += 1
         self._coverage = None
         return True
+
+    def _match_gain(self, prepared: Prepared, step: int = 3) -> float:
+        """Least-squares gain ``<p, n> / <n, n>`` of the (already converted) frame against the
+        panorama over their overlap, on every ``step``-th pixel; values >= 250 (clipped) are
+        left out; 1 if the overlap is too small. Clamped to [0.5, 2]."""
+        num = den = 0.0
+        count = 0
+        for bx, m in prepared.parts:
+            ms = np.ascontiguousarray(m[::step, ::step])
+            new = cv2.remap(self._src, ms, None, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            if self.blend == "last":
+                old = self._rgba[bx.r0:bx.r1:step, bx.c0:bx.c1:step]
+                ok = (new[..., 3] == 255) & (old[..., 3] == 255)
+                p = old[ok, :3].astype(np.float32)
+            else:
+                acc = self._acc[bx.r0:bx.r1:step, bx.c0:bx.c1:step]
+                ok = (new[..., 3] == 255) & (acc[..., 3] > 0.05 * 255)
+                p = acc[ok, :3] / acc[ok, 3:4] * np.float32(255.0)
+            n = new[ok, :3].astype(np.float32)
+            keep = (p < 250) & (n < 250) & (n > 5)
+            p, n = p[keep], n[keep]
+            num += float(p @ n)
+            den += float(n @ n)
+            count += p.size
+        if count < 300 or den <= 0:
+            return 1.0
+        return float(min(2.0, max(0.5, num / den)))
 
     def warp(self, frame: np.ndarray, R: np.ndarray) -> list[tuple[Box, np.ndarray]]:
         """The frame resampled on its footprint, without touching the panorama.
