@@ -335,3 +335,38 @@ def test_serve_cli_rejects_bad_arguments(tmp_path, capsys):
     assert main(["serve", "--data", str(tmp_path / "nope")]) == 2
     assert "not a directory" in capsys.readouterr().err
     assert main(["serve", "--export-dir", str(tmp_path / "nope")]) == 2
+
+
+def test_switching_datasets_and_a_failing_loader(dataset, rig):
+    other = build_dataset("other", rig.raw_imu, None, None, calibration=rig.calibration)
+
+    def broken():
+        raise DataError("broken.p", "truncated file")
+
+    st = AppState({"rig": lambda: dataset, "other": lambda: other, "broken": broken},
+                  panorama_width=PANO_W)
+    try:
+        st.start()
+        first_opt = st.optimizer
+        st.set_time(5.0)
+        st.select_dataset("other")
+        assert st.dataset is other and st.time == 0.0 and st.stitcher is None
+        assert st.optimizer is not first_opt
+        with pytest.raises(DataError, match="broken.p"):
+            st.select_dataset("broken")
+        assert st.dataset is other
+        assert st.metrics()["error"] == "no VICON for this dataset"
+    finally:
+        st.close()
+
+
+def test_a_finished_run_restitches_the_panorama_with_the_new_estimate(state):
+    state.stitch_all()
+    assert state.stitcher.wait_idle(60)
+    before = state.stitcher.image()
+    state.run_optimizer(60, 0.02)
+    wait_optimizer_idle(state)
+    wait_for(lambda: state._stitched_version == state.snapshot.version, 10, "restitch request")
+    assert state.stitcher.wait_idle(60)
+    after = state.stitcher.image()
+    assert before.shape == after.shape and not np.array_equal(before, after)
