@@ -8,7 +8,8 @@ reverse mode, the reference), the compile time and the time per iteration after 
 (best and median of several timed runs of fused chunks), the speed ratio measured in the same
 run, the machine load (``os.getloadavg``) before and after, and the peak resident memory.
 The time per iteration is a wall-clock figure on a shared machine: compare ratios within one
-run, and read it together with the load.
+run, and read it together with the load. CPU time (``time.process_time``, all threads of this
+process) is printed beside it: it is much less sensitive to other processes' load.
 """
 
 from __future__ import annotations
@@ -63,21 +64,23 @@ def time_path(samples: ImuSamples, q0: np.ndarray, gradient: str, iters: int, re
               chunk: int = 10) -> dict[str, float]:
     """Compile once, then time ``repeats`` runs of ``iters`` iterations (fresh state each)."""
     cfg = PGDConfig(learning_rate=0.02, gradient=gradient, chunk=chunk)
-    t0 = time.perf_counter()
     first = PGDOptimizer(samples, q0, cfg)
+    c0 = time.process_time()
     first.compile()
+    compile_cpu = time.process_time() - c0
     compile_s = first.compile_seconds
-    setup_s = time.perf_counter() - t0 - compile_s
-    per_iter = []
+    per_iter, cpu_iter = [], []
     for _ in range(repeats):
         opt = PGDOptimizer(samples, q0, cfg)  # compiled chunk is cached: no recompilation
         opt.compile()
+        c0 = time.process_time()
         opt.run(iters)
+        cpu_iter.append((time.process_time() - c0) / max(opt.iteration, 1))
         per_iter.append(opt.optimize_seconds / max(opt.iteration, 1))
         assert opt.trace_count == 1
-    return {"compile_s": compile_s, "setup_s": setup_s, "best_ms": 1e3 * min(per_iter),
-            "median_ms": 1e3 * statistics.median(per_iter),
-            "final_cost": opt.cost_history[-1].total}
+    return {"compile_s": compile_s, "compile_cpu_s": compile_cpu,
+            "best_ms": 1e3 * min(per_iter), "median_ms": 1e3 * statistics.median(per_iter),
+            "cpu_ms": 1e3 * statistics.median(cpu_iter), "final_cost": opt.cost_history[-1].total}
 
 
 def fmt_load() -> str:
@@ -105,21 +108,23 @@ def main() -> int:
     for gradient in ("analytic", "autodiff"):
         r = time_path(samples, q0, gradient, args.iters, args.repeats)
         res[gradient] = r
-        print(f"{gradient:9s}: {r['best_ms']:.3f} ms/iteration (median {r['median_ms']:.3f}), "
-              f"compile {r['compile_s']:.2f} s, final cost {r['final_cost']:.4f}")
+        print(f"{gradient:9s}: {r['best_ms']:.3f} ms/iteration wall (median {r['median_ms']:.3f}; "
+              f"CPU {r['cpu_ms']:.3f} ms), compile {r['compile_s']:.2f} s wall "
+              f"({r['compile_cpu_s']:.2f} s CPU), final cost {r['final_cost']:.4f}")
     print(f"speed-up analytic vs autodiff (same run): "
           f"x{res['autodiff']['median_ms'] / res['analytic']['median_ms']:.1f}")
 
     sizes = [5_000, 50_000] + ([] if args.quick else [500_000])
     print("\n== scaling in T (synthetic), analytic path ==")
-    print(f"{'T':>8} {'ms/iter':>9} {'ns/sample/iter':>15} {'compile s':>10}")
+    print(f"{'T':>8} {'ms/iter':>9} {'CPU ms/iter':>12} {'ns/sample/iter':>15} {'compile s':>10}")
     rows = []
     for n in sizes:
         s, q0n = synthetic(n)
         iters = max(20, int(args.iters * 5_000 / n))
         r = time_path(s, q0n, "analytic", iters, max(2, args.repeats // 2))
         rows.append((n, r))
-        print(f"{n:8d} {r['best_ms']:9.3f} {1e6 * r['best_ms'] / n:15.1f} {r['compile_s']:10.2f}")
+        print(f"{n:8d} {r['best_ms']:9.3f} {r['cpu_ms']:12.3f} {1e6 * r['best_ms'] / n:15.1f} "
+              f"{r['compile_s']:10.2f}")
     if len(rows) > 1:
         (n0, r0), (n1, r1) = rows[0], rows[-1]
         print(f"time ratio T={n1}/T={n0}: x{r1['best_ms'] / r0['best_ms']:.1f} "
