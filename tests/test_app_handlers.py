@@ -310,20 +310,24 @@ def test_app_scene_follows_the_state_and_reports_the_real_port(dataset):
         assert app.port != port and app.url == f"http://127.0.0.1:{app.port}"
         assert app.host == "127.0.0.1"
         st.start()
+
+        def shown(t: float) -> bool:  # the refresh thread has drawn time t
+            want = st.poses_at(t)["estimate"]
+            got = np.array(app.scene.frames["estimate"].wxyz)
+            x, *_series, marker = app.plots.rpy["roll"].data
+            return (bool(np.allclose(got, want, atol=1e-9)) and len(x) > 0
+                    and abs(x[np.argmax(marker)] - t) < 1e-9
+                    and app.timeline.time.value == pytest.approx(t))
+
         st.set_time(1.0)
-        app.refresh({"time", "dataset", "plot_time"})
+        wait_for(lambda: shown(1.0), 10, "the views at t = 1 s")
         q1 = np.array(app.scene.frames["estimate"].wxyz)
         idx1 = app.scene.frame_index
-        np.testing.assert_allclose(q1, st.poses_at()["estimate"], atol=1e-9)
         st.set_time(9.0)
-        app.refresh({"time", "plot_time"})
+        wait_for(lambda: shown(9.0), 10, "the views at t = 9 s")
         q2 = np.array(app.scene.frames["estimate"].wxyz)
         assert np.degrees(Q.angle_between(q1, q2)) > 5.0
-        assert app.scene.frame_index > idx1
-        assert app.timeline.time.value == pytest.approx(9.0)
-        # the "now" marker is drawn at the current time
-        x, *_series, marker = app.plots.rpy["roll"].data
-        assert x[np.argmax(marker)] == pytest.approx(9.0)
+        wait_for(lambda: app.scene.frame_index > idx1, 10, "the camera frame")
     finally:
         app.stop()
         busy.close()
