@@ -71,8 +71,9 @@ def browser():
         b.close()
 
 
-@pytest.fixture()
+@pytest.fixture(scope="module")
 def page(app, browser):
+    """One tab for the whole module (loading the page is the slow part under SwiftShader)."""
     ctx = browser.new_context(viewport={"width": 1400, "height": 900}, accept_downloads=True)
     pg = ctx.new_page()
     pg.set_default_timeout(TIMEOUT_MS)
