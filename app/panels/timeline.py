@@ -44,12 +44,17 @@ class TimelinePanel:
             self.show_vicon = gui.add_checkbox("Show VICON", initial_value=True)
             self.show_integration = gui.add_checkbox("Show integration", initial_value=True)
         self._playing_label = False
+        # The slider value this panel last wrote (None: follow the state). A different value
+        # is a client's scrub whose callback has not run yet: refresh must not overwrite it
+        # (while playing, the slider is rewritten 30 times a second and scrubs were lost).
+        self._written: float | None = None
 
         @self.time.on_update
         @guarded(server, "Time")
         def _(event: viser.GuiEvent) -> None:
             if event.client is not None:  # user scrubbed (server-side sets echo back too)
                 state.set_time(self.time.value)
+                self._written = None
 
         @self.play.on_click
         @guarded(server, "Play")
@@ -93,7 +98,9 @@ class TimelinePanel:
         if "dataset" in topics:
             self.time.max = max(st.duration, 0.01)
         if "time" in topics or "dataset" in topics:
-            self.time.value = round(st.time, 2)
+            if self._written is None or self.time.value == self._written or "dataset" in topics:
+                self._written = round(st.time, 2)
+                self.time.value = self._written
         playing = st.player.playing
         if playing != self._playing_label:
             self._playing_label = playing
