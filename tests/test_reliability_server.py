@@ -456,6 +456,7 @@ def test_export_button_over_the_wire_downloads_and_reports_failures(
 
 N_CLIENTS = 10
 LOAD_SECONDS = 60.0
+TAIL_SECONDS = 15.0
 
 
 def _check_snapshot(snap: Any, n: int) -> None:
@@ -479,15 +480,20 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     time.sleep(0.5)
     stats: dict[str, Any] = {"lr_latency": [], "time_latency": [], "relay_latency": [],
                              "http_latency": [], "rss": [], "threads": [], "checks": 0,
-                             "iterations": [], "lost_scrubs": 0}
+                             "iterations": [], "lost_scrubs": 0, "superseded_scrubs": 0}
 
-    async def one_round(seconds: float, actions: bool) -> list[WireClient]:
+    async def one_round(seconds: float, actions: bool, tail: float = 0.0
+                        ) -> list[WireClient]:
+        """``seconds`` with the optimiser running, then ``tail`` seconds with it paused
+        (clients, playback and actions go on: memory must then stay flat)."""
         clients = [await WireClient(app.port, f"c{i}").connect() for i in range(N_CLIENTS)]
         a, b, watcher = clients[0], clients[1], clients[2]
         rng = np.random.default_rng(0)
         lrs_a, lrs_b = [0.004, 0.008, 0.012], [0.006, 0.010, 0.014]
-        end = time.monotonic() + seconds
+        pause_at = time.monotonic() + seconds
+        end = pause_at + tail
         last_sample = 0.0
+        scrubs: list[tuple[float, str]] = []
 
         async def actor(c: WireClient, lrs: list[float], offset: float) -> None:
             k = 0
@@ -503,12 +509,19 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
                 # scrub far from where the player is
                 dur = state.duration
                 target = round(float((state.time + dur / 2 + offset) % dur), 2)
+                sent = time.monotonic()
+                scrubs.append((sent, c.name))
                 await c.set_value("Time", target)
                 try:
                     lat = await wait_for(lambda t=target: abs(state.time - t) < 1.0, 1.0)
                     stats["time_latency"].append(lat)
                 except AssertionError:
-                    stats["lost_scrubs"] += 1
+                    # lost, unless the other actor scrubbed meanwhile (last writer wins)
+                    if not any(sent < t1 <= sent + 1.0 and who != c.name
+                               for t1, who in scrubs):
+                        stats["lost_scrubs"] += 1
+                    else:
+                        stats["superseded_scrubs"] += 1
                 await asyncio.sleep(float(rng.uniform(0.1, 0.4)))
 
         async def relay_probe() -> None:
@@ -535,12 +548,16 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
                      asyncio.create_task(relay_probe())]
         while time.monotonic() < end:
             now = time.monotonic()
+            if tail and now >= pause_at and state.optimizer.busy:
+                state.pause_optimizer()
+                stats["iterations_at_pause"] = state.snapshot.iteration
             snap = state.snapshot
             _check_snapshot(snap, n)
             stats["checks"] += 1
             if now - last_sample >= 1.0:
                 last_sample = now
-                stats["rss"].append(rss_mb())
+                stats["rss_tail" if tail and now >= pause_at + 1.0 else "rss"].append(
+                    rss_mb())
                 stats["threads"].append(threading.active_count())
                 stats["iterations"].append(snap.iteration)
             await asyncio.sleep(0.1)
@@ -573,12 +590,14 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     threads0, fds0, rss0 = threading.active_count(), open_fds(), rss_mb()
     names0 = sorted(t.name for t in threading.enumerate())
     stats.update({k: [] for k in ("lr_latency", "time_latency", "relay_latency",
-                                  "http_latency", "rss", "threads", "iterations")})
-    stats["lost_scrubs"] = 0
+                                  "http_latency", "rss", "rss_tail", "threads",
+                                  "iterations")})
+    stats["lost_scrubs"] = stats["superseded_scrubs"] = 0
     it0 = state.snapshot.iteration
 
     start_work()
-    clients = asyncio.run(_round_and_close(one_round, close_all, LOAD_SECONDS, keep=True))
+    clients = asyncio.run(_round_and_close(one_round, close_all, LOAD_SECONDS, keep=True,
+                                           tail=TAIL_SECONDS))
     stop_work()
 
     # --- responsiveness
@@ -586,7 +605,8 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
                                              "http_latency")}
     summary = {k: (len(v), float(np.median(v)) if v.size else None,
                    float(v.max()) if v.size else None) for k, v in lat.items()}
-    print("\nload test:", summary, "lost scrubs", stats["lost_scrubs"],
+    print("\nload test:", summary, "lost scrubs", stats["lost_scrubs"], "superseded",
+          stats["superseded_scrubs"],
           "rss", stats["rss"][:1], "->", stats["rss"][-1:], "max", max(stats["rss"]),
           "threads", min(stats["threads"]), max(stats["threads"]),
           "iterations", it0, "->", state.snapshot.iteration,
@@ -595,8 +615,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     for k, v in lat.items():
         assert v.size >= 10, f"too few {k} samples"
         assert v.max() < 1.0, f"{k}: slowest {v.max():.3f} s"
-    assert stats["lost_scrubs"] <= max(1, len(lat["time_latency"]) // 50), \
-        f"{stats['lost_scrubs']} scrubs were not applied within 1 s"
+    assert stats["lost_scrubs"] == 0, f"{stats['lost_scrubs']} scrubs were not applied"
     # --- the optimiser really ran, and kept one consistent state
     assert state.snapshot.iteration > it0 + 100
     assert all(b >= a for a, b in zip(stats["iterations"], stats["iterations"][1:],
@@ -607,24 +626,37 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     lr_core = state.optimizer._opt.learning_rate if state.optimizer._opt is not None else lr_worker
     assert lr_gui == lr_worker == lr_core, (lr_gui, lr_worker, lr_core)
     assert state.snapshot.status != "diverged", state.snapshot.message
-    # --- memory: no growth beyond noise over the last 40 s
-    rss = np.asarray(stats["rss"])
-    assert rss.size >= 50
-    growth = float(rss[-10:].mean() - rss[10:20].mean())
-    assert growth < 60.0, f"RSS grew by {growth:.0f} MB during the run ({rss[10]:.0f} -> " \
-                          f"{rss[-1]:.0f} MB)"
+    # --- memory. While optimising, the cost history grows with the iterations (one record
+    # per iteration, kept for the cost plot): bounded by the iteration count, not by time.
+    # With the optimiser paused (clients, playback, scrubbing and LR changes going on) the
+    # resident size must stay flat.
+    rss, tail = np.asarray(stats["rss"]), np.asarray(stats["rss_tail"])
+    assert rss.size >= 50 and tail.size >= 10
+    iters = stats["iterations_at_pause"] - it0
+    growth = float(rss[-5:].mean() - rss[5:10].mean())
+    print(f"rss while optimising {rss[5]:.0f} -> {rss[-1]:.0f} MB over {iters} iterations "
+          f"({1e3 * growth / max(iters, 1):.2f} MB per 1000); paused tail {tail[0]:.0f} -> "
+          f"{tail[-1]:.0f} MB")
+    assert growth < 100.0, f"RSS grew by {growth:.0f} MB while optimising"
+    assert float(tail.max() - tail[:3].mean()) < 15.0, f"RSS grows with the optimiser " \
+        f"paused: {tail.tolist()}"
     # --- nothing left behind by 10 connections
     time.sleep(1.0)
     names1 = sorted(t.name for t in threading.enumerate())
-    assert threading.active_count() <= threads0, (names0, names1)
+    # viser's callback pool grows on demand up to its fixed size and keeps idle threads:
+    # bounded by design; every other thread must be gone with the clients
+    pool = [t for t in names1 if t.startswith("ThreadPoolExecutor-")]
+    assert len(pool) <= app.server._thread_executor._max_workers
+    assert [t for t in names1 if t not in pool] == [t for t in names0 if not t.startswith(
+        "ThreadPoolExecutor-")], (names0, names1)
     assert open_fds() <= fds0 + 1, (fds0, open_fds())
     assert len(app.server.get_clients()) == 0
-    print(f"threads {threads0} -> {threading.active_count()}, fds {fds0} -> {open_fds()}, "
-          f"rss {rss0:.0f} -> {rss_mb():.0f} MB")
+    print(f"threads {threads0} -> {threading.active_count()} ({len(pool)} in viser's pool), "
+          f"fds {fds0} -> {open_fds()}, rss {rss0:.0f} -> {rss_mb():.0f} MB")
 
 
 async def _round_and_close(one_round: Any, close_all: Any, seconds: float,
-                           keep: bool = False) -> list[WireClient]:
-    clients = await one_round(seconds, actions=True)
+                           keep: bool = False, tail: float = 0.0) -> list[WireClient]:
+    clients = await one_round(seconds, actions=True, tail=tail)
     await close_all(clients)
     return clients if keep else []
