@@ -408,8 +408,8 @@ class AppState:
             return
         if not force and snap.status in ("running", "compiling"):
             return  # restitch once the run ends; chunks would restart it constantly
-        self._stitched_version = snap.version
         st.set_orientation(ds.ts, self.estimate)
+        self._stitched_version = snap.version  # after: readers see the request pending
 
     def _on_stitch(self, progress: StitchProgress) -> None:
         self._notify({"panorama"})

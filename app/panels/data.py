@@ -31,6 +31,7 @@ class DataPanel:
                 btn.on_upload(self._make_upload(kind))
                 self.uploads[kind] = btn
             self.info = server.gui.add_markdown("")
+        self._written: str | None = None
 
         @self.dropdown.on_update
         @guarded(server, "Dataset")
@@ -39,6 +40,7 @@ class DataPanel:
             ds = state.dataset
             if ds is not None and ds.name == name:
                 return
+            self._written = None  # a failed load puts the loaded name back
             handle = notify_loading(server, event.client, name)
             try:
                 state.select_dataset(name)
@@ -67,7 +69,9 @@ class DataPanel:
         names = tuple(self.state.dataset_names)
         if tuple(self.dropdown.options) != names:
             self.dropdown.options = names
-        self.dropdown.value = ds.name
+        if ds.name != self._written:  # mirror state changes, not a pending client choice
+            self._written = ds.name
+            self.dropdown.value = ds.name
         parts = [f"**{ds.name}**: {len(ds.samples)} IMU samples over {ds.duration:.1f} s"]
         parts.append(f"VICON: {len(ds.vicon)} frames" if ds.vicon is not None else "VICON: none")
         if ds.camera is not None:

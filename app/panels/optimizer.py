@@ -38,6 +38,7 @@ class OptimizerPanel:
             self.progress = gui.add_progress_bar(0.0)
             self.status = gui.add_markdown("Optimiser: compiling in the background ...")
         self._last_status = ""
+        self._lr_written: float | None = None
 
         @self.run.on_click
         @guarded(server, "Run")
@@ -68,9 +69,13 @@ class OptimizerPanel:
         snap = st.snapshot
         worker = st.optimizer
         if worker is not None:
+            # Write only when the optimiser's rate changed since we last wrote it (another
+            # tab): a different value in the handle may be this client's edit whose callback
+            # has not run yet, and must not be overwritten.
             lr = worker.learning_rate
-            if abs(float(self.lr.value) - lr) > 1e-12:
-                self.lr.value = lr  # another tab changed it
+            if lr != self._lr_written:
+                self._lr_written = lr
+                self.lr.value = lr
         frac = snap.iteration / snap.target if snap.target else 0.0
         self.progress.value = float(min(100.0, 100.0 * frac))
         self.progress.animated = snap.status in ("running", "compiling")

@@ -42,6 +42,7 @@ class PanoramaPanel:
             self.info = gui.add_markdown("")
             self.export = gui.add_button("Export panorama PNG", icon=viser.Icon.DOWNLOAD)
         self._shown_version = -1
+        self._written: tuple[str, bool] | None = None
 
         @self.projection.on_update
         @guarded(server, "Projection")
@@ -79,10 +80,11 @@ class PanoramaPanel:
     def refresh(self, topics: set[str]) -> None:
         st = self.state
         if "dataset" in topics or "panorama" in topics:
-            if self.projection.value != st.projection:
-                self.projection.value = st.projection
-            if self.follow.value != st.follow_timeline:
-                self.follow.value = st.follow_timeline
+            # Mirror state changes only (not pending client edits, see OptimizerPanel).
+            shown = (st.projection, st.follow_timeline)
+            if shown != self._written:
+                self._written = shown
+                self.projection.value, self.follow.value = shown
         sw = st.stitcher
         if sw is None:
             if topics & {"dataset", "panorama"}:
