@@ -273,6 +273,8 @@ class SyntheticRig:
         world_image: name of the world image of the camera.
         seed: the seed.
         motion: the analytic motion (``motion.quat(t - t0)`` evaluates the truth anywhere).
+        gyro_bias_drift: (N, 3) rad/s, the random-walk part of the gyro bias (body axes) on
+            top of ``gyro_bias_rad_s``; zeros when ``gyro_bias_walk=0``.
     """
 
     raw_imu: RawImu
@@ -293,6 +295,7 @@ class SyntheticRig:
     world_image: str
     seed: int
     motion: Motion = field(repr=False)
+    gyro_bias_drift: np.ndarray | None = field(default=None, repr=False)
 
     def orientation_at(self, ts: np.ndarray) -> np.ndarray:
         """True orientation (N, 4) wxyz at IMU-clock unix times ``ts``."""
@@ -334,6 +337,7 @@ def make_rig(
     gyro_noise_counts: float = 0.55,
     acc_noise_counts: float = 0.3,
     gyro_bias_offset_counts: float = 1.5,
+    gyro_bias_walk: float = 1.5e-3,
     lin_acc: bool = True,
     vicon_rate_hz: float = 100.0,
     vicon_noise_deg: float = 0.05,
@@ -364,6 +368,11 @@ def make_rig(
         gyro_noise_counts, acc_noise_counts: white noise std in counts (before rounding).
         gyro_bias_offset_counts: the true gyro bias differs from the calibration's default
             by U(-x, x) counts per axis.
+        gyro_bias_walk: gyro bias instability, rad/s/sqrt(s): on top of the constant bias the
+            zero-rate output wanders as a random walk starting at 0 at the first sample (so
+            the static-start bias estimate is right at first and slowly goes stale, as on a
+            real MEMS gyro; ~0.3 deg/s after 40 s at the default, enough to make plain
+            integration drift by a few degrees). 0 = constant bias.
         lin_acc: add small linear accelerations (+-0.01-0.03 g) while moving.
         vicon_rate_hz, vicon_noise_deg: VICON rate and rotation noise (deg, per axis std).
         vicon_dropouts: number of short NaN runs (2-12 frames) in VICON.
@@ -406,7 +415,14 @@ def make_rig(
     gb = np.asarray(calib.gyro_bias) + rng.uniform(
         -gyro_bias_offset_counts, gyro_bias_offset_counts, 3
     )
-    counts = calib.counts_from_si(w_true, a_true, gyro_bias=gb)
+    if gyro_bias_walk > 0:
+        # separate stream: the other draws (and hence trajectories, noise) do not change
+        wrng = np.random.default_rng(seed + 31337)
+        steps_b = wrng.normal(0.0, 1.0, (n, 3)) * np.sqrt(np.diff(t_rel, prepend=0.0))[:, None]
+        bias_drift = gyro_bias_walk * np.cumsum(steps_b, axis=0)
+    else:
+        bias_drift = np.zeros((n, 3))
+    counts = calib.counts_from_si(w_true + bias_drift, a_true, gyro_bias=gb)
     gch, ach = list(calib.gyro_channels), list(calib.acc_channels)
     counts[:, gch] += rng.normal(0.0, gyro_noise_counts, (n, 3))
     counts[:, ach] += rng.normal(0.0, acc_noise_counts, (n, 3))
@@ -514,6 +530,7 @@ def make_rig(
         world_image=world_image,
         seed=int(seed),
         motion=motion,
+        gyro_bias_drift=bias_drift,
     )
 
 

@@ -41,7 +41,7 @@ SCRAMBLED = Calibration(
 @pytest.fixture(scope="module")
 def scrambled_rigs():
     return [
-        make_rig(seed, with_camera=False, calibration=SCRAMBLED, tilt_deg=40,
+        make_rig(seed, with_camera=False, calibration=SCRAMBLED, tilt_deg=40, gyro_bias_walk=0.0,
                  vicon_clock_offset_s=0.03 * seed - 0.02, vicon_ts_jitter_s=0.008)
         for seed in (1, 2)
     ]
@@ -219,7 +219,7 @@ def test_fit_recovers_permutation_signs_scales_biases(scrambled_rigs):
 
 
 def test_fit_from_one_set():
-    rig = make_rig(11, with_camera=False, calibration=SCRAMBLED)
+    rig = make_rig(11, with_camera=False, calibration=SCRAMBLED, gyro_bias_walk=0.0)
     c = fit_calibration([(rig.raw_imu, rig.vicon)])
     assert c.gyro_channels == SCRAMBLED.gyro_channels and c.acc_channels == SCRAMBLED.acc_channels
     np.testing.assert_allclose(c.gyro_scale, SCRAMBLED.gyro_scale, rtol=0.01)

@@ -84,12 +84,28 @@ def test_body_rates_match_orientation_kinematics(rig):
 def test_calibrating_recovers_truth(rig):
     samples, rep = calibrate(rig.raw_imu, rig.calibration)
     assert abs(rep.static_samples - rig.static_samples) <= 6
-    err_g = samples.gyro - rig.truth_gyro
+    # the random-walk part of the bias is what a static-start calibration cannot know
+    drift = rig.gyro_bias_drift - rig.gyro_bias_drift[: rep.static_samples].mean(axis=0)
+    err_g = samples.gyro - rig.truth_gyro - drift
     noise = 0.55 * np.abs(np.asarray(rig.calibration.gyro_scale))
     assert np.all(np.abs(err_g.mean(axis=0)) < 0.2 * noise)
     assert np.all(err_g.std(axis=0) < 1.5 * noise)
     err_a = samples.acc - rig.truth_acc
     assert np.all(np.abs(err_a.mean(axis=0)) < 0.002) and np.all(err_a.std(axis=0) < 0.006)
+
+
+def test_gyro_bias_walk_makes_integration_drift():
+    steady = make_rig(0, with_camera=False, gyro_bias_walk=0.0)
+    walking = make_rig(0, with_camera=False)
+    assert not steady.gyro_bias_drift.any()
+    # same trajectory and noise draws; only the bias differs
+    np.testing.assert_array_equal(steady.truth.quat, walking.truth.quat)
+    errs = []
+    for r in (steady, walking):
+        samples, _ = calibrate(r.raw_imu, r.calibration)
+        q = _integrate(samples.ts, samples.gyro, r.truth.quat[0])
+        errs.append(np.degrees(quat.angle_between(q, r.truth.quat)).mean())
+    assert errs[1] > 2.0 * errs[0]
 
 
 def test_plain_integration_tracks_truth(rig):
