@@ -31,7 +31,8 @@ def synthetic_run(tmp_path_factory):
     """One PGD run on the synthetic rig writing every output (shared by several tests)."""
     d = tmp_path_factory.mktemp("synthetic")
     paths = {"out": d / "est.npz", "report": d / "report.json", "plot": d / "rpy.png"}
-    code = main(["estimate", "--synthetic", "--quiet", "--out", str(paths["out"]),
+    code = main(["estimate", "--synthetic", "--method", "pgd", "--quiet",
+                 "--out", str(paths["out"]),
                  "--report", str(paths["report"]), "--plot", str(paths["plot"])])
     return code, paths
 
@@ -146,20 +147,20 @@ def test_course_files_from_the_synthetic_rig_with_saturation(tmp_path, capsys):
     assert (tmp_path / "rpy_cost.png").read_bytes().startswith(PNG_MAGIC)
 
 
-def test_clock_offset_reported_and_applied_on_request(tmp_path, capsys):
+def test_clock_offset_estimated_applied_by_default_and_overridable(tmp_path, capsys):
     from core.synthetic import make_rig, write_rig
 
     rig = make_rig(seed=4, vicon_clock_offset_s=0.06, with_camera=False, duration_s=20.0)
     paths = write_rig(rig, tmp_path / "data")
     common = ["--imu", str(paths["imu"]), "--vicon", str(paths["vicon"]), "--method",
               "integrate", "--quiet"]
-    code, _, err = run_cli([*common, "--report", str(tmp_path / "a.json")], capsys)
+    code, _, err = run_cli([*common, "--clock-offset", "0", "--report",
+                            str(tmp_path / "a.json")], capsys)
     assert code == 0, err
     default = json.loads((tmp_path / "a.json").read_text())
     assert default["clock_offset_estimate_s"] == pytest.approx(0.06, abs=0.01)
     assert default["clock_offset_applied_s"] == 0.0
-    code, _, err = run_cli([*common, "--clock-offset", "auto", "--report",
-                            str(tmp_path / "b.json")], capsys)
+    code, _, err = run_cli([*common, "--report", str(tmp_path / "b.json")], capsys)
     assert code == 0, err
     auto = json.loads((tmp_path / "b.json").read_text())
     assert auto["clock_offset_applied_s"] == pytest.approx(0.06, abs=0.01)
@@ -248,7 +249,7 @@ def test_shared_set_1_roll_pitch_mae(ece276a_dir, tmp_path, capsys):
     rep = tmp_path / "r1.json"
     code, out, err = run_cli(["--imu", str(ece276a_dir / "imu" / "imuRaw1.p"),
                               "--vicon", str(ece276a_dir / "vicon" / "viconRot1.p"),
-                              "--quiet", "--report", str(rep)], capsys)
+                              "--method", "pgd", "--quiet", "--report", str(rep)], capsys)
     assert code == 0, err
     r = json.loads(rep.read_text())
     assert r["mae_deg"]["roll"] <= 2.0 and r["mae_deg"]["pitch"] <= 2.0

@@ -42,8 +42,9 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                      help="use the embedded synthetic rig (with its VICON) instead of a file")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig (default 0)")
     p.add_argument("--vicon", type=Path, help="VICON file to score against")
-    p.add_argument("--method", default="pgd", choices=sorted(ESTIMATORS),
-                   help="estimator (default pgd: the seed's cost, equal weights); "
+    p.add_argument("--method", default="smoother", choices=sorted(ESTIMATORS),
+                   help="estimator (default smoother: the project's most accurate; pgd is the "
+                   "seed's cost with equal weights, solved by projected gradient descent); "
                    + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,
                    help="maximum iterations (default: the method's own; PGD 200)")
@@ -53,9 +54,10 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    help="stop when the relative cost decrease per iteration is below X; "
                         "0 = run all iterations (PGD default 0)")
     p.add_argument("--calib", type=Path, help="calibration JSON (default: shipped one)")
-    p.add_argument("--clock-offset", default="0",
-                   help="VICON clock minus IMU clock in seconds, or 'auto' to estimate and "
-                        "apply it (default 0; it is always estimated and reported)")
+    p.add_argument("--clock-offset", default="auto",
+                   help="VICON clock minus IMU clock in seconds, or 'auto' (default) to "
+                        "estimate it from the estimate's angular rates against VICON's and apply "
+                        "it, as `compare` does (a pure time shift; it is always reported)")
     p.add_argument("--out", type=Path, help="write the trajectory (.npz: ts, quat)")
     p.add_argument("--report", type=Path, help="write the JSON report")
     p.add_argument("--plot", type=Path,
