@@ -57,6 +57,22 @@ the order of a MEMS gyro's low-pass group delay) is worth 0.4-0.8 degrees of inc
 BROAD's fast trials and does not change the course sets' results under the per-estimate clock
 alignment (0.483/0.487 vs 0.486/0.488 deg roll/pitch MAE at 0 and 3.5 ms).
 
+## How much the clock alignment matters (measured, not a setting of the table)
+
+The ECE276A roll/pitch margin under 0.5 deg is thin and depends on how the IMU-VICON clock
+offset is handled; the ranking does not. Mean roll / pitch MAE over sets 1-6, degrees:
+
+| clock offset | smoother | vqf_offline | ekf |
+|---|---|---|---|
+| per estimate (`--clock-offset auto`, the tables below) | 0.486 / 0.488 | 0.949 / 0.773 | 0.902 / 0.792 |
+| one per set, from the calibrated raw gyro vs VICON, same for every method | 0.509 / 0.503 | 0.991 / 0.795 | 0.930 / 0.803 |
+| the same, smoother with `gyro_delay=0` | 0.483 / 0.487 | | |
+| none (`--clock-offset 0`) | 0.679 / 0.607 | 1.156 / 0.886 | 1.079 / 0.881 |
+
+The smoother's `gyro_delay` (3.5 ms) was chosen for BROAD, whose reference is already
+time-aligned; on the course sets a per-set clock offset already contains the gyro's delay, so
+the two add up. Without the delay the smoother loses to offline VQF on BROAD's fast trials.
+
 """
 
 
