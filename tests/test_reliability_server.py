@@ -480,7 +480,8 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     time.sleep(0.5)
     stats: dict[str, Any] = {"lr_latency": [], "time_latency": [], "relay_latency": [],
                              "http_latency": [], "rss": [], "threads": [], "checks": 0,
-                             "iterations": [], "lost_scrubs": 0, "superseded_scrubs": 0}
+                             "iterations": [], "lost_scrubs": 0, "superseded_scrubs": 0,
+                             "lost_lr": 0, "superseded_lr": 0}
 
     async def one_round(seconds: float, actions: bool, tail: float = 0.0
                         ) -> list[WireClient]:
@@ -494,6 +495,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
         end = pause_at + tail
         last_sample = 0.0
         scrubs: list[tuple[float, str]] = []
+        lr_sends: list[tuple[float, str]] = []
 
         async def actor(c: WireClient, lrs: list[float], offset: float) -> None:
             k = 0
@@ -501,23 +503,34 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
                 k += 1
                 lr = lrs[k % len(lrs)]
                 if state.optimizer.learning_rate != lr:
+                    sent = time.monotonic()
+                    lr_sends.append((sent, c.name))
                     await c.set_value("Learning rate", lr)
-                    # the handler ran (or the other actor overwrote it meanwhile)
-                    lat = await wait_for(lambda lr=lr: state.optimizer.learning_rate == lr
-                                         or app.optimizer_panel.lr.value != lr, 5)
-                    stats["lr_latency"].append(lat)
+                    try:
+                        lat = await wait_for(lambda lr=lr: state.optimizer.learning_rate == lr,
+                                             1.0)
+                        stats["lr_latency"].append(time.monotonic() - sent)
+                        del lat
+                    except AssertionError:
+                        if any(sent - 0.5 < t1 <= sent + 1.0 and who != c.name
+                               for t1, who in lr_sends):
+                            stats["superseded_lr"] += 1
+                        else:
+                            stats["lost_lr"] += 1
                 # scrub far from where the player is
                 dur = state.duration
-                target = round(float((state.time + dur / 2 + offset) % dur), 2)
+                # away from the ends (the player loops at the end)
+                target = round(float(2.0 + (state.time + dur / 2 + offset) % (dur - 4.0)), 2)
                 sent = time.monotonic()
                 scrubs.append((sent, c.name))
                 await c.set_value("Time", target)
                 try:
-                    lat = await wait_for(lambda t=target: abs(state.time - t) < 1.0, 1.0)
-                    stats["time_latency"].append(lat)
+                    await wait_for(lambda t=target: abs(state.time - t) < 1.0, 1.0)
+                    stats["time_latency"].append(time.monotonic() - sent)
                 except AssertionError:
-                    # lost, unless the other actor scrubbed meanwhile (last writer wins)
-                    if not any(sent < t1 <= sent + 1.0 and who != c.name
+                    # lost, unless the other actor scrubbed at about the same time: the two
+                    # connections race and the last one to arrive wins
+                    if not any(sent - 0.5 < t1 <= sent + 1.0 and who != c.name
                                for t1, who in scrubs):
                         stats["lost_scrubs"] += 1
                     else:
@@ -532,9 +545,12 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
                 k += 1
                 s = speeds[k % 3]
                 uid = a.uuid_of("Speed")
+                if watcher.values.get(uid) == s:  # already shown (e.g. left by a past round)
+                    s = speeds[(k + 1) % 3]
+                sent = time.monotonic()
                 await a.set_value("Speed", s)
-                stats["relay_latency"].append(await wait_for(
-                    lambda s=s, uid=uid: watcher.values.get(uid) == s, 5))
+                await wait_for(lambda s=s, uid=uid: watcher.values.get(uid) == s, 5)
+                stats["relay_latency"].append(time.monotonic() - sent)
                 t1 = time.monotonic()
                 await asyncio.to_thread(
                     lambda: urllib.request.urlopen(app.url, timeout=5).read())
@@ -592,7 +608,8 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     stats.update({k: [] for k in ("lr_latency", "time_latency", "relay_latency",
                                   "http_latency", "rss", "rss_tail", "threads",
                                   "iterations")})
-    stats["lost_scrubs"] = stats["superseded_scrubs"] = 0
+    for k in ("lost_scrubs", "superseded_scrubs", "lost_lr", "superseded_lr"):
+        stats[k] = 0
     it0 = state.snapshot.iteration
 
     start_work()
@@ -606,7 +623,8 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     summary = {k: (len(v), float(np.median(v)) if v.size else None,
                    float(v.max()) if v.size else None) for k, v in lat.items()}
     print("\nload test:", summary, "lost scrubs", stats["lost_scrubs"], "superseded",
-          stats["superseded_scrubs"],
+          stats["superseded_scrubs"], "lost lr", stats["lost_lr"], "superseded",
+          stats["superseded_lr"],
           "rss", stats["rss"][:1], "->", stats["rss"][-1:], "max", max(stats["rss"]),
           "threads", min(stats["threads"]), max(stats["threads"]),
           "iterations", it0, "->", state.snapshot.iteration,
@@ -616,6 +634,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
         assert v.size >= 10, f"too few {k} samples"
         assert v.max() < 1.0, f"{k}: slowest {v.max():.3f} s"
     assert stats["lost_scrubs"] == 0, f"{stats['lost_scrubs']} scrubs were not applied"
+    assert stats["lost_lr"] == 0, f"{stats['lost_lr']} learning-rate changes were not applied"
     # --- the optimiser really ran, and kept one consistent state
     assert state.snapshot.iteration > it0 + 100
     assert all(b >= a for a, b in zip(stats["iterations"], stats["iterations"][1:],
