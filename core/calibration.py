@@ -729,40 +729,22 @@ def estimate_clock_offset(
     calib: Calibration | None = None,
     *,
     max_offset_s: float = 1.0,
-    step_s: float = 0.002,
 ) -> float:
     """IMU -> VICON clock offset ``d`` in seconds, such that ``t_vicon = t_imu + d``.
 
-    Maximises the correlation of the angular-rate magnitudes (gyro with the calibration's
-    scales and the static-period bias, vs VICON); independent of axis order and signs.
+    The gyro counts are turned into body rates with the calibration's scales and the
+    static-period bias (axis order and signs do not matter: only the rate magnitude is used),
+    then :func:`core.evaluation.estimate_clock_offset` correlates them with VICON's rates.
     """
+    from core.evaluation import estimate_clock_offset as correlate_rates
+
     calib = nominal_calibration() if calib is None else calib
     ts = np.asarray(raw.ts, dtype=np.float64)
     g = calib.gyro_counts(raw.counts)
     n_static = detect_static_period(ts, g)
     bias = g[:n_static].mean(axis=0) if n_static >= 2 else np.median(g, axis=0)
-    gn = np.linalg.norm((g - bias) * np.abs(np.asarray(calib.gyro_scale)), axis=1)
-    gn = _moving_mean(gn[:, None], 5)[:, 0]
-    tv, wv = vicon_body_rates(vicon)
-    wn = np.linalg.norm(wv, axis=1)
-
-    def score(off: float) -> float:
-        wi = np.interp(ts + off, tv, wn, left=np.nan, right=np.nan)
-        m = np.isfinite(wi)
-        if m.sum() < 50 or np.std(wi[m]) == 0 or np.std(gn[m]) == 0:
-            return -np.inf
-        return float(np.corrcoef(wi[m], gn[m])[0, 1])
-
-    offs = np.arange(-max_offset_s, max_offset_s + step_s / 2, step_s)
-    sc = np.array([score(o) for o in offs])
-    if not np.isfinite(sc).any():
-        raise DataError(vicon.source, "IMU and VICON time ranges do not overlap")
-    k = int(np.nanargmax(sc))
-    if 0 < k < len(offs) - 1 and np.isfinite(sc[k - 1]) and np.isfinite(sc[k + 1]):
-        den = sc[k - 1] - 2 * sc[k] + sc[k + 1]
-        if den < 0:
-            return float(offs[k] + 0.5 * step_s * (sc[k - 1] - sc[k + 1]) / den)
-    return float(offs[k])
+    rates = (g - bias) * np.abs(np.asarray(calib.gyro_scale))
+    return float(correlate_rates(ts, rates, vicon, max_offset=max_offset_s))
 
 
 @dataclass(frozen=True)
