@@ -40,7 +40,8 @@ _BORDER_N = 32
 _MARGIN_PX = 2
 #: remap maps are evaluated exactly on a grid of at most this spacing (degrees, for a camera
 #: of ~277 px focal length; scaled by 1/sqrt(focal)) and upsampled: error ~0.01 frame px
-_MAP_STEP_DEG = 0.75
+#: (4 panorama px at 1920 px wide for the default 277.1 px camera; 0.75 gave 3.998 -> 3 px)
+_MAP_STEP_DEG = 0.76
 #: directions further off the optical axis than 80 degrees are never sampled
 _COS_MAX_OFF_AXIS = math.cos(math.radians(80.0))
 _SENTINEL = -1.0e6
@@ -60,10 +61,11 @@ class Box:
 
 @dataclass(frozen=True)
 class Prepared:
-    """The geometry of one frame: ``[(box, map)]``, ``map`` (h, w, 2) float32 frame coordinates
-    for the box's panorama pixels (see :meth:`Stitcher.prepare`)."""
+    """The geometry of one frame: ``[(box, (map_x, map_y))]``, two (h, w) float32 planes of
+    frame column and row for the box's panorama pixels (see :meth:`Stitcher.prepare`; two
+    planes rather than one (h, w, 2) map: cheaper to upsample and to remap with)."""
 
-    parts: list[tuple[Box, np.ndarray]]
+    parts: list[tuple[Box, tuple[np.ndarray, np.ndarray]]]
 
 
 class Stitcher:
@@ -114,6 +116,10 @@ class Stitcher:
         lon = P.col_to_lon(S * (np.arange(-o, P.width // S + o + 1)) + S / 2.0)
         self._cl, self._sl = np.cos(lat), np.sin(lat)
         self._co, self._si = np.cos(lon), np.sin(lon)
+        # float32 copies for the pinhole maps (frame coordinates of a few hundred px: float32
+        # rounding is ~1e-4 px, far below the upsampling error; half the memory traffic)
+        self._cl32, self._sl32 = self._cl.astype(np.float32), self._sl.astype(np.float32)
+        self._co32, self._si32 = self._co.astype(np.float32), self._si.astype(np.float32)
         self._src = np.empty((h, w, 4), dtype=np.uint8)
         self._src[..., 3] = 255
         if blend == "mean":
@@ -167,7 +173,7 @@ class Stitcher:
         prepares frame k+1 on a helper thread while frame k is sampled)."""
         R = _check_rotation(R)
         Rt = R.T
-        parts = [(bx, self.maps(Rt, bx, f"map{slot}.{i}"))
+        parts = [(bx, self._planes(Rt, bx, f"map{slot}.{i}"))
                  for i, bx in enumerate(self.footprint(R))]
         return Prepared(parts)
 
@@ -193,14 +199,14 @@ class Stitcher:
                 # fringe around the frame cv2 blends the frame with the existing panorama
                 # (antialiased edges; over empty panorama this gives premultiplied colour with
                 # partial alpha, which image() converts to straight alpha).
-                cv2.remap(self._src, m, None, cv2.INTER_LINEAR,
+                cv2.remap(self._src, m[0], m[1], cv2.INTER_LINEAR,
                           dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
                           borderMode=cv2.BORDER_TRANSPARENT)
         else:
             np.multiply(self._src, self._weight4, out=self._srcf)
             for bx, m in prepared.parts:
                 warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
-                cv2.remap(self._srcf, m, None, cv2.INTER_LINEAR, dst=warped,
+                cv2.remap(self._srcf, m[0], m[1], cv2.INTER_LINEAR, dst=warped,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
                 view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
                 cv2.add(view, warped, dst=view)
@@ -215,8 +221,9 @@ class Stitcher:
         num = den = 0.0
         count = 0
         for bx, m in prepared.parts:
-            ms = np.ascontiguousarray(m[::step, ::step])
-            new = cv2.remap(self._src, ms, None, cv2.INTER_LINEAR,
+            mx = np.ascontiguousarray(m[0][::step, ::step])
+            my = np.ascontiguousarray(m[1][::step, ::step])
+            new = cv2.remap(self._src, mx, my, cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             if self.blend == "last":
                 old = self._rgba[bx.r0:bx.r1:step, bx.c0:bx.c1:step]
@@ -248,7 +255,8 @@ class Stitcher:
         out = []
         for bx in self.footprint(R):
             dst = np.zeros((bx.r1 - bx.r0, bx.c1 - bx.c0, 4), dtype=np.uint8)
-            cv2.remap(self._src, self.maps(Rt, bx, "warpmap"), None, cv2.INTER_LINEAR, dst=dst,
+            mx, my = self._planes(Rt, bx, "warpmap")
+            cv2.remap(self._src, mx, my, cv2.INTER_LINEAR, dst=dst,
                       borderMode=cv2.BORDER_TRANSPARENT)
             out.append((bx, dst))
         return out
@@ -340,6 +348,13 @@ class Stitcher:
         axis get a sentinel far outside the frame, so they (and cells mixing them with valid
         samples) are never sampled.
         """
+        mx, my = self._planes(Rt, bx, buffer)
+        return np.stack([mx, my], axis=-1)
+
+    def _planes(self, Rt: np.ndarray, bx: Box,
+                buffer: str = "map") -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`maps` as two (r1-r0, c1-c0) float32 planes (column, row); views of reused
+        buffers named after ``buffer`` (valid until the next call with the same name)."""
         S = self.map_step
         hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
         # coarse samples on the global grid (centres at S j + S/2), one step beyond the box
@@ -351,22 +366,26 @@ class Stitcher:
         co, si = self._co[jc0 + o:jc1 + 1 + o], self._si[jc0 + o:jc1 + 1 + o]
         dr, dc = bx.r0 - S * jr0, bx.c0 - S * jc0  # box origin in the upsampled grid
         cam = self.camera
-        uv = np.empty((jr, jc, 2), dtype=np.float32)
+        u = np.empty((jr, jc), dtype=np.float32)
+        v = np.empty((jr, jc), dtype=np.float32)
         if isinstance(cam, PinholeCamera):
             # rows of M: numerators u x, v x and x of the pinhole projection of R^T d_w;
             # each is cos(lat) (m0 cos lon + m1 sin lon) + sin(lat) m2 (separable grid)
             M = np.array([[cam.cx, -cam.fx, 0.0], [cam.cy, 0.0, -cam.fy], [1.0, 0.0, 0.0]]) @ Rt
+            M = M.astype(np.float32)
+            co = self._co32[jc0 + o:jc1 + 1 + o]
+            si = self._si32[jc0 + o:jc1 + 1 + o]
             B = M[:, 0:1] * co + M[:, 1:2] * si  # (3, jc)
-            P = np.multiply.outer(cl, B)  # (jr, 3, jc)
-            P += np.multiply.outer(sl, M[:, 2])[:, :, None]
+            P = np.multiply.outer(self._cl32[jr0 + o:jr1 + 1 + o], B)  # (jr, 3, jc)
+            P += np.multiply.outer(self._sl32[jr0 + o:jr1 + 1 + o], M[:, 2])[:, :, None]
             x = P[:, 2]
             bad = x < _COS_MAX_OFF_AXIS
             any_bad = bool(bad.any())
             if any_bad:
                 x[bad] = 1.0
             inv = 1.0 / x
-            np.multiply(P[:, 0], inv, out=uv[..., 0])
-            np.multiply(P[:, 1], inv, out=uv[..., 1])
+            np.multiply(P[:, 0], inv, out=u)
+            np.multiply(P[:, 1], inv, out=v)
         else:
             cl, sl = cl[:, None], sl[:, None]
             x = cl * (Rt[0, 0] * co + Rt[0, 1] * si) + sl * Rt[0, 2]
@@ -374,16 +393,20 @@ class Stitcher:
             z = cl * (Rt[2, 0] * co + Rt[2, 1] * si) + sl * Rt[2, 2]
             bad = x < _COS_MAX_OFF_AXIS
             any_bad = bool(bad.any())
-            u, v, _ = cam.project(np.stack([np.where(bad, 1.0, x), y, z], axis=-1))
-            uv[..., 0] = u
-            uv[..., 1] = v
+            uu, vv, _ = cam.project(np.stack([np.where(bad, 1.0, x), y, z], axis=-1))
+            u[...] = uu
+            v[...] = vv
         if any_bad:
-            uv[bad] = _SENTINEL
-        if S == 1:
-            return uv[dr:dr + hh, dc:dc + ww]  # a fresh array: no shared buffer
-        buf = self._buffer(buffer, (jr * S, jc * S, 2))
-        cv2.resize(uv, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
-        return buf[dr:dr + hh, dc:dc + ww]
+            u[bad] = _SENTINEL
+            v[bad] = _SENTINEL
+        if S == 1:  # fresh arrays: no shared buffer
+            return u[dr:dr + hh, dc:dc + ww], v[dr:dr + hh, dc:dc + ww]
+        out = []
+        for name, plane in (("x", u), ("y", v)):
+            buf = self._buffer(f"{buffer}.{name}", (jr * S, jc * S))
+            cv2.resize(plane, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
+            out.append(buf[dr:dr + hh, dc:dc + ww])
+        return out[0], out[1]
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A reusable contiguous float32 work array of ``shape`` (grown on demand): fresh
