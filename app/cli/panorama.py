@@ -38,7 +38,8 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                      help="trajectory .npz (ts, quat wxyz) from `imu-panorama estimate --out`")
     p.add_argument("--use", choices=("estimate", "vicon", "truth"), default="estimate",
                    help="with --synthetic and no orientation file: which orientation to use")
-    p.add_argument("--method", default="pgd", help="estimator for --imu / --synthetic")
+    p.add_argument("--method", default="smoother",
+                   help="estimator for --imu / --synthetic (default smoother; pgd = the seed's)")
     p.add_argument("--iters", type=int, default=None, help="estimator iterations")
     p.add_argument("--lr", type=float, default=None, help="estimator learning rate")
     p.add_argument("--tol", type=float, default=None, help="estimator tolerance (0 = all)")
