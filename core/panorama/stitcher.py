@@ -203,7 +203,8 @@ class Stitcher:
                           dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
                           borderMode=cv2.BORDER_TRANSPARENT)
         else:
-            np.multiply(self._src, self._weight4, out=self._srcf)
+            # cv2 rather than numpy: same float32 products, half the time (and no GIL)
+            cv2.multiply(self._src, self._weight4, dst=self._srcf, dtype=cv2.CV_32F)
             for bx, m in prepared.parts:
                 warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
                 cv2.remap(self._srcf, m[0], m[1], cv2.INTER_LINEAR, dst=warped,
