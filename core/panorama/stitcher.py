@@ -453,10 +453,17 @@ class Stitcher:
 
 def _check_rotation(R: np.ndarray) -> np.ndarray:
     """``R`` as float64 (3, 3); DataError unless finite and a rotation (R^T R = I, det 1)."""
-    if np.shape(R) != (3, 3) or not np.all(np.isfinite(R)):
+    if np.shape(R) != (3, 3):
         raise DataError("rotation", f"expected a finite (3, 3) matrix, got {np.shape(R)}")
     Rf = np.asarray(R, dtype=np.float64)
-    if np.abs(Rf.T @ Rf - np.eye(3)).max() > 1e-3 or np.linalg.det(Rf) <= 0:
+    # on 9 Python floats: numpy's per-call overhead would dominate (this runs per frame)
+    (a, b, c), (d, e, f), (g, h, i) = Rf.tolist()
+    if not all(map(math.isfinite, (a, b, c, d, e, f, g, h, i))):
+        raise DataError("rotation", f"expected a finite (3, 3) matrix, got {np.shape(R)}")
+    gram = (a * a + d * d + g * g - 1.0, b * b + e * e + h * h - 1.0, c * c + f * f + i * i - 1.0,
+            a * b + d * e + g * h, a * c + d * f + g * i, b * c + e * f + h * i)
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if max(map(abs, gram)) > 1e-3 or det <= 0:
         raise DataError("rotation", "not a rotation matrix (R^T R != I or det R <= 0)")
     return Rf
 
