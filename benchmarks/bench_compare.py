@@ -64,8 +64,8 @@ offset is handled; the ranking does not. Mean roll / pitch MAE over sets 1-6, de
 
 | clock offset | smoother | vqf_offline | ekf |
 |---|---|---|---|
-| per estimate (`--clock-offset auto`, the tables below) | 0.486 / 0.488 | 0.949 / 0.773 | 0.902 / 0.792 |
-| one per set, from the calibrated raw gyro vs VICON, same for every method | 0.509 / 0.503 | 0.991 / 0.795 | 0.930 / 0.803 |
+| per estimate (`auto`, the tables below) | 0.486 / 0.488 | 0.949 / 0.773 | 0.902 / 0.792 |
+| one per set (raw gyro vs VICON), same for all | 0.509 / 0.503 | 0.991 / 0.795 | 0.930 / 0.803 |
 | the same, smoother with `gyro_delay=0` | 0.483 / 0.487 | | |
 | none (`--clock-offset 0`) | 0.679 / 0.607 | 1.156 / 0.886 | 1.079 / 0.881 |
 
