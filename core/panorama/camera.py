@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import Self
 
 import numpy as np
 
@@ -38,8 +39,32 @@ def _border_uv(width: int, height: int, n_per_edge: int) -> tuple[np.ndarray, np
     return u, v
 
 
+class _FrameMethods:
+    """What both camera models derive from their ``width``, ``height`` and ``ray``."""
+
+    width: int
+    height: int
+
+    def ray(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def border_rays(self, n_per_edge: int = 32) -> np.ndarray:
+        """Unit body rays along the image border (outer pixel edges) as a closed loop, (4n, 3)."""
+        return self.ray(*_border_uv(self.width, self.height, n_per_edge))
+
+    def scaled(self, factor: float) -> Self:
+        """The same camera at ``factor`` times the resolution (same fields of view)."""
+        return replace(self, width=max(1, round(self.width * factor)),  # type: ignore[type-var]
+                       height=max(1, round(self.height * factor)))
+
+    def centre_weight(self) -> np.ndarray:
+        """Blending weight ``(H, W)`` float32: tent ``(1-|x|)(1-|y|)`` of the normalised pixel
+        offset from the image centre, 1 at the centre, 0 half a pixel beyond the border."""
+        return _tent(self.width, self.height)
+
+
 @dataclass(frozen=True)
-class PinholeCamera:
+class PinholeCamera(_FrameMethods):
     """Pinhole camera looking along body +x (image right = body -y, image up = body +z).
 
     Attributes:
@@ -97,23 +122,10 @@ class PinholeCamera:
         v = self.cy - self.fy * d[..., 2] / xs
         return u, v, front
 
-    def border_rays(self, n_per_edge: int = 32) -> np.ndarray:
-        """Unit body rays along the image border (outer pixel edges) as a closed loop, (4n, 3)."""
-        return self.ray(*_border_uv(self.width, self.height, n_per_edge))
-
-    def scaled(self, factor: float) -> PinholeCamera:
-        """The same camera at ``factor`` times the resolution (same fields of view)."""
-        return replace(self, width=max(1, round(self.width * factor)),
-                       height=max(1, round(self.height * factor)))
-
-    def centre_weight(self) -> np.ndarray:
-        """Blending weight ``(H, W)`` float32: tent ``(1-|x|)(1-|y|)`` of the normalised pixel
-        offset from the image centre, 1 at the centre, 0 half a pixel beyond the border."""
-        return _tent(self.width, self.height)
 
 
 @dataclass(frozen=True)
-class AngularCamera:
+class AngularCamera(_FrameMethods):
     """The seed's linear pixel -> angle camera (equations 10-11), in this project's signs.
 
     Azimuth ``az = -(u - cx) hfov / W`` and elevation ``el = -(v - cy) vfov / H`` (radians;
@@ -175,18 +187,6 @@ class AngularCamera:
         v = np.where(front, self.cy - el * self.px_per_rad_y, np.nan)
         return u, v, front
 
-    def border_rays(self, n_per_edge: int = 32) -> np.ndarray:
-        """Unit body rays along the image border (outer pixel edges) as a closed loop, (4n, 3)."""
-        return self.ray(*_border_uv(self.width, self.height, n_per_edge))
-
-    def scaled(self, factor: float) -> AngularCamera:
-        """The same camera at ``factor`` times the resolution (same fields of view)."""
-        return replace(self, width=max(1, round(self.width * factor)),
-                       height=max(1, round(self.height * factor)))
-
-    def centre_weight(self) -> np.ndarray:
-        """Blending weight ``(H, W)`` float32 (see :meth:`PinholeCamera.centre_weight`)."""
-        return _tent(self.width, self.height)
 
 
 CameraModel = PinholeCamera | AngularCamera
