@@ -6,11 +6,11 @@ import builtins
 
 import numpy as np
 import pytest
+from motion_fixtures import make_motion, tilt_error_deg
 
 from core.baselines import BASELINES, INSTALL_HINT, MissingBaselineError, run_baseline
 from core.errors import ImuPanoramaError
 from core.initial import initial_orientation
-from core.smoother_synthetic import make_motion, tilt_error_deg
 
 
 @pytest.fixture(scope="module")

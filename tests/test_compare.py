@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import scipy.io
+from motion_fixtures import make_motion
 
 from app.cli.main import main
 from core import quaternion as quat
-from core.smoother_synthetic import make_motion
 
 METHODS = ["smoother", "vqf_offline", "madgwick"]
 

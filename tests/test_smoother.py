@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from motion_fixtures import make_motion, tilt_error_deg
 
 from core import quaternion as quat
 from core.data import ImuSamples
@@ -25,7 +26,6 @@ from core.smoother import (
     solve_block_tridiagonal,
     to_banded,
 )
-from core.smoother_synthetic import make_motion, tilt_error_deg
 
 
 def _random_block_tridiagonal(rng: np.random.Generator, T: int, n: int):

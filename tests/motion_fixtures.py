@@ -1,4 +1,4 @@
-"""Synthetic calibrated IMU motion with known truth, for testing estimators (smoother, baselines).
+"""Calibrated synthetic motion with known truth for the smoother, baseline and compare tests.
 
 Unlike :mod:`core.synthetic` (the course rig in raw ADC counts), this writes calibrated
 :class:`core.data.ImuSamples` directly: a smooth rotation about all three axes, optional
