@@ -34,8 +34,6 @@ def render_in_subprocess(seed: int = 0, timeout: float = 600.0) -> Camera:
         proc = subprocess.run(
             [sys.executable, "-m", "app.synthetic_camera", "--seed", str(seed), "--out", out],
             cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=timeout,
-            # lower priority: the optimiser's JIT compile and the page come first
-            preexec_fn=(lambda: os.nice(10)) if hasattr(os, "nice") else None,
         )
         if proc.returncode != 0:
             tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
@@ -55,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
+    if hasattr(os, "nice"):
+        os.nice(10)  # lower priority: the server's JIT compile and the page come first
     from core.synthetic import make_rig
 
     cam = make_rig(seed=args.seed, with_camera=True).camera
