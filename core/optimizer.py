@@ -60,8 +60,10 @@ class PGDConfig:
         dtype: device dtype, ``"float32"`` (default) or ``"float64"`` (needs
             ``jax_enable_x64``).
         block: time-block length (samples) of the analytic path: longer recordings are
-            processed block by block inside each iteration so the working set stays in cache
-            (~25% faster at T = 500k); results are identical. Default 65536.
+            processed block by block inside each iteration (a ``lax.scan`` over windows);
+            results are identical. Measured on a quiet machine at T = 500k, one pass
+            (21 ms/iteration) beats blocks of 65536 (30 ms), so the default 2**22 only blocks
+            recordings beyond ~4M samples, to bound the working set.
     """
 
     learning_rate: float = 0.02
@@ -73,7 +75,7 @@ class PGDConfig:
     gradient: Literal["analytic", "autodiff"] = "analytic"
     divergence_factor: float = 2.0
     dtype: str = "float32"
-    block: int = 65536
+    block: int = 1 << 22
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
