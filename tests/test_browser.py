@@ -120,7 +120,10 @@ def test_time_slider_moves_the_frames_and_the_camera_image(app, page):
     assert np.degrees(Q.angle_between(q0, q1)) > 3.0
     np.testing.assert_allclose(q1, st.poses_at()["estimate"], atol=1e-6)
     assert not np.array_equal(app.scene.frustum.image, img0)
-    assert float(slider.get_attribute("aria-valuenow")) == pytest.approx(st.time, abs=0.02)
+    # the page converges on the state's time (a server write queued just before the click
+    # may reach the page after it; the server then resends the state's value)
+    wait_for(lambda: abs(float(slider.get_attribute("aria-valuenow")) - st.time) <= 0.02, 10,
+             "the slider to show the state's time")
 
 
 def test_play_advances_the_time_and_pause_stops_it(app, page):

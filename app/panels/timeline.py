@@ -99,8 +99,15 @@ class TimelinePanel:
             self.time.max = max(st.duration, 0.01)
         if "time" in topics or "dataset" in topics:
             if self._written is None or self.time.value == self._written or "dataset" in topics:
-                self._written = round(st.time, 2)
-                self.time.value = self._written
+                v = round(st.time, 2)
+                if self._written is None and self.time.value == v:
+                    # After a client's scrub the handle already holds v, so viser would skip
+                    # the write; but a server write queued just before the scrub can still
+                    # reach that tab (and the others) after it and leave a stale slider.
+                    # Writing a value 1e-9 off (invisible at step 0.01) makes viser resend.
+                    v += 1e-9
+                self._written = v
+                self.time.value = v
         playing = st.player.playing
         if playing != self._playing_label:
             self._playing_label = playing
