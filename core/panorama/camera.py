@@ -39,14 +39,32 @@ def _border_uv(width: int, height: int, n_per_edge: int) -> tuple[np.ndarray, np
     return u, v
 
 
-class _FrameMethods:
-    """What both camera models derive from their ``width``, ``height`` and ``ray``."""
+@dataclass(frozen=True)
+class _CameraBase:
+    """Image size and fields of view shared by both camera models, and what follows from them
+    (principal point, pixel grids, border rays, blending weight); ``ray`` is the model."""
 
-    width: int
-    height: int
+    width: int = 320
+    height: int = 240
+    hfov_deg: float = 60.0
+    vfov_deg: float = 45.0
+
+    @property
+    def cx(self) -> float:
+        """Principal point (optical-axis) column, ``(W-1)/2``."""
+        return (self.width - 1) / 2.0
+
+    @property
+    def cy(self) -> float:
+        """Principal point (optical-axis) row, ``(H-1)/2``."""
+        return (self.height - 1) / 2.0
 
     def ray(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
+
+    def rays(self) -> np.ndarray:
+        """Unit body-frame rays of every pixel centre, ``(H, W, 3)`` float64."""
+        return self.ray(*_grid(self.width, self.height))
 
     def border_rays(self, n_per_edge: int = 32) -> np.ndarray:
         """Unit body rays along the image border (outer pixel edges) as a closed loop, (4n, 3)."""
@@ -54,7 +72,7 @@ class _FrameMethods:
 
     def scaled(self, factor: float) -> Self:
         """The same camera at ``factor`` times the resolution (same fields of view)."""
-        return replace(self, width=max(1, round(self.width * factor)),  # type: ignore[type-var]
+        return replace(self, width=max(1, round(self.width * factor)),
                        height=max(1, round(self.height * factor)))
 
     def centre_weight(self) -> np.ndarray:
@@ -64,7 +82,7 @@ class _FrameMethods:
 
 
 @dataclass(frozen=True)
-class PinholeCamera(_FrameMethods):
+class PinholeCamera(_CameraBase):
     """Pinhole camera looking along body +x (image right = body -y, image up = body +z).
 
     Attributes:
@@ -73,11 +91,6 @@ class PinholeCamera(_FrameMethods):
         hfov_deg: horizontal field of view, degrees.
         vfov_deg: vertical field of view, degrees.
     """
-
-    width: int = 320
-    height: int = 240
-    hfov_deg: float = 60.0
-    vfov_deg: float = 45.0
 
     model = "pinhole"
 
@@ -91,26 +104,12 @@ class PinholeCamera(_FrameMethods):
         """Vertical focal length in pixels, ``(H/2) / tan(vfov/2)``."""
         return (self.height / 2.0) / math.tan(math.radians(self.vfov_deg) / 2.0)
 
-    @property
-    def cx(self) -> float:
-        """Principal point column, ``(W-1)/2``."""
-        return (self.width - 1) / 2.0
-
-    @property
-    def cy(self) -> float:
-        """Principal point row, ``(H-1)/2``."""
-        return (self.height - 1) / 2.0
-
     def ray(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Unit body-frame rays ``(..., 3)`` of pixel coordinates (column ``u``, row ``v``)."""
         u = np.asarray(u, dtype=np.float64)
         v = np.asarray(v, dtype=np.float64)
         d = np.stack([np.ones_like(u), -(u - self.cx) / self.fx, -(v - self.cy) / self.fy], -1)
         return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-    def rays(self) -> np.ndarray:
-        """Unit body-frame rays of every pixel centre, ``(H, W, 3)`` float64."""
-        return self.ray(*_grid(self.width, self.height))
 
     def project(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Body-frame directions ``(..., 3)`` -> ``(u, v, in_front)``; ``u, v`` are NaN behind."""
@@ -125,7 +124,7 @@ class PinholeCamera(_FrameMethods):
 
 
 @dataclass(frozen=True)
-class AngularCamera(_FrameMethods):
+class AngularCamera(_CameraBase):
     """The seed's linear pixel -> angle camera (equations 10-11), in this project's signs.
 
     Azimuth ``az = -(u - cx) hfov / W`` and elevation ``el = -(v - cy) vfov / H`` (radians;
@@ -139,22 +138,7 @@ class AngularCamera(_FrameMethods):
         vfov_deg: vertical field of view, degrees (< 180).
     """
 
-    width: int = 320
-    height: int = 240
-    hfov_deg: float = 60.0
-    vfov_deg: float = 45.0
-
     model = "angular"
-
-    @property
-    def cx(self) -> float:
-        """Optical-axis column, ``(W-1)/2``."""
-        return (self.width - 1) / 2.0
-
-    @property
-    def cy(self) -> float:
-        """Optical-axis row, ``(H-1)/2``."""
-        return (self.height - 1) / 2.0
 
     @property
     def px_per_rad_x(self) -> float:
@@ -172,10 +156,6 @@ class AngularCamera(_FrameMethods):
         el = -(np.asarray(v, dtype=np.float64) - self.cy) / self.px_per_rad_y
         ce = np.cos(el)
         return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=-1)
-
-    def rays(self) -> np.ndarray:
-        """Unit body-frame rays of every pixel centre, ``(H, W, 3)`` float64."""
-        return self.ray(*_grid(self.width, self.height))
 
     def project(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Body-frame directions ``(..., 3)`` -> ``(u, v, in_front)`` (NaN where ``x <= 0``)."""
