@@ -75,6 +75,16 @@ class _CameraBase:
         return replace(self, width=max(1, round(self.width * factor)),
                        height=max(1, round(self.height * factor)))
 
+    def inside(self, d: np.ndarray, margin_px: float = 1.0) -> np.ndarray:
+        """Whether body-frame directions ``(..., 3)`` (any positive length) project at least
+        ``margin_px`` pixels inside the image, ``margin_px <= u <= W-1-margin_px`` and the same
+        for ``v`` (pixel centres at integers): a bilinear sample there uses image pixels only.
+        Bool array of shape ``d.shape[:-1]``."""
+        u, v, front = self.project(d)
+        with np.errstate(invalid="ignore"):
+            return front & (u >= margin_px) & (u <= self.width - 1 - margin_px) \
+                & (v >= margin_px) & (v <= self.height - 1 - margin_px)
+
     def centre_weight(self) -> np.ndarray:
         """Blending weight ``(H, W)`` float32: tent ``(1-|x|)(1-|y|)`` of the normalised pixel
         offset from the image centre, 1 at the centre, 0 half a pixel beyond the border."""
@@ -121,6 +131,12 @@ class PinholeCamera(_CameraBase):
         v = self.cy - self.fy * d[..., 2] / xs
         return u, v, front
 
+    def inside(self, d: np.ndarray, margin_px: float = 1.0) -> np.ndarray:
+        """:meth:`_CameraBase.inside` as linear inequalities in ``d`` (no division, any float
+        dtype): ``|fx y| <= (cx - m) x`` and ``|fy z| <= (cy - m) x`` with ``x > 0``."""
+        x, y, z = d[..., 0], d[..., 1], d[..., 2]
+        mu, mv = self.cx - margin_px, self.cy - margin_px
+        return (x > 0) & (np.abs(y) * self.fx <= mu * x) & (np.abs(z) * self.fy <= mv * x)
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from core.data import Camera, Trajectory
 from core.errors import DataError
 
 from .stitcher import Stitcher
+from .visibility import plan_overwrites
 
 #: frames transposed at a time when the stack is in the course's (H, W, 3, K) layout
 FRAME_BLOCK = 64
@@ -157,7 +158,7 @@ class StitchReport:
 def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
            progress: bool = False,
            on_frame: Callable[[int, np.ndarray, np.ndarray], None] | None = None,
-           prefetch: bool = True) -> StitchReport:
+           prefetch: bool | None = None, skip_overwritten: bool = True) -> StitchReport:
     """Add every frame with an orientation to ``stitcher`` (in time order).
 
     Args:
@@ -165,8 +166,16 @@ def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
         camera: frames ``(K, H, W, 3)`` and timestamps.
         orientations: per-frame rotations from :func:`frame_orientations`.
         progress: show a tqdm progress bar.
-        on_frame: optional callback ``(k, frame, R)`` after each added frame.
-        prefetch: prepare the next frame's geometry on a helper thread (same result).
+        on_frame: optional callback ``(k, frame, R)`` after each added frame (the stitcher
+            then holds every frame in full: no overwrite skipping).
+        prefetch: prepare the next frame's geometry on a helper thread (same result). The
+            default (None) does so only without overwrite skipping: with it, the remaining
+            per-frame work is mostly Python holding the GIL, and the thread hand-offs cost
+            more than they save (measured in docs/panorama.md).
+        skip_overwritten: with ``blend="last"`` and no exposure matching, skip the pixels of
+            each frame that a later frame repaints completely (:mod:`.visibility`; the same
+            panorama, bit for bit, for a fraction of the sampling). The plan is built inside
+            the timed loop.
     """
     if orientations.R.shape[0] != len(camera):
         raise DataError(camera.source, f"{len(camera)} frames but {orientations.R.shape[0]} "
@@ -180,21 +189,28 @@ def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
     outside0 = stitcher.frames_outside
     added = 0
     t0 = time.perf_counter()
-    # The geometry of frame k+1 (footprint, maps) is prepared on a helper thread while frame k
-    # is sampled on this one (numpy and cv2 release the GIL in their loops); two map slots.
+    plan = None
+    if skip_overwritten and on_frame is None and stitcher.blend == "last" \
+            and stitcher.exposure == "none" and idx.size > 1:
+        plan = plan_overwrites(stitcher.projection, stitcher.camera, orientations.R[idx])
+    # The geometry of frame n+1 (footprint, what to write, maps) is prepared on a helper thread
+    # while frame n is sampled on this one (cv2 releases the GIL; the helper's numpy work
+    # overlaps the sampling); two map buffer slots.
+    if prefetch is None:
+        prefetch = plan is None
     pool = ThreadPoolExecutor(1, thread_name_prefix="stitch-prepare") if prefetch else None
     try:
         pending = None
         if pool is not None and idx.size:
-            pending = pool.submit(stitcher.prepare, orientations.R[idx[0]], 0)
+            pending = pool.submit(stitcher.prepare, orientations.R[idx[0]], plan, 0, 0)
         for n, (k, frame) in enumerate(iter_frames(camera.frames, idx)):
             if pool is not None:
                 prepared = pending.result()
                 if n + 1 < idx.size:
-                    pending = pool.submit(stitcher.prepare, orientations.R[idx[n + 1]],
-                                          (n + 1) % 2)
+                    pending = pool.submit(stitcher.prepare, orientations.R[idx[n + 1]], plan,
+                                          n + 1, (n + 1) % 2)
             else:
-                prepared = stitcher.prepare(orientations.R[k])
+                prepared = stitcher.prepare(orientations.R[k], plan, n)
             if stitcher.add_prepared(frame, prepared):
                 added += 1
             if on_frame is not None:

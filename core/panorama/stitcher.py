@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -30,6 +31,9 @@ from core.errors import DataError
 
 from .camera import Camera, PinholeCamera
 from .projection import TWO_PI, Equirectangular, Projection
+
+if TYPE_CHECKING:
+    from .visibility import OverwritePlan
 
 BLENDS = ("last", "mean")
 EXPOSURES = ("none", "match")
@@ -60,12 +64,29 @@ class Box:
 
 
 @dataclass(frozen=True)
-class Prepared:
-    """The geometry of one frame: ``[(box, (map_x, map_y))]``, two (h, w) float32 planes of
-    frame column and row for the box's panorama pixels (see :meth:`Stitcher.prepare`; two
-    planes rather than one (h, w, 2) map: cheaper to upsample and to remap with)."""
+class CoarseMaps:
+    """Frame coordinates on the coarse global grid around one footprint box (see
+    :meth:`Stitcher.coarse_maps`): ``u``, ``v`` (jr, jc) float32 frame column and row at
+    panorama pixels ``S j + S/2`` (``S`` = map step), ``box`` the panorama pixels they cover,
+    ``dr``, ``dc`` the box origin in the upsampled grid."""
 
-    parts: list[tuple[Box, tuple[np.ndarray, np.ndarray]]]
+    box: Box
+    u: np.ndarray
+    v: np.ndarray
+    dr: int
+    dc: int
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """The geometry of one frame (see :meth:`Stitcher.prepare`): per footprint part, its coarse
+    maps and the boxes to write (the whole part, or with an overwrite plan only what later
+    frames do not repaint). ``outside``: the footprint lies outside the projection."""
+
+    parts: list[tuple[CoarseMaps, list[Box]]]
+    outside: bool = False
+    #: per part the upsampled maps, if :meth:`Stitcher.prepare` was given a buffer slot
+    maps: list[tuple[np.ndarray, np.ndarray]] | None = None
 
 
 class Stitcher:
@@ -166,62 +187,99 @@ class Stitcher:
         """
         return self.add_prepared(frame, self.prepare(R))
 
-    def prepare(self, R: np.ndarray, slot: int = 0) -> Prepared:
-        """The geometry of one frame (footprint boxes and remap maps) without touching the
-        panorama, for :meth:`add_prepared`. Thread-safe with respect to ``add_prepared`` on
-        another thread as long as the two use different ``slot`` numbers (the batch stitch
-        prepares frame k+1 on a helper thread while frame k is sampled)."""
+    def prepare(self, R: np.ndarray, plan: OverwritePlan | None = None, k: int = 0,
+                slot: int | None = None) -> Prepared:
+        """The geometry of one frame (footprint boxes and coarse maps) without touching the
+        panorama, for :meth:`add_prepared`. Without ``slot`` it uses no shared buffers, so a
+        helper thread can prepare frame k+1 while frame k is sampled.
+
+        Args:
+            R: (3, 3) rotation body -> world.
+            plan: batch overwrite plan (:mod:`core.panorama.visibility`, blend ``last`` with
+                no exposure matching only): keep only the parts of the footprint that no
+                later frame repaints.
+            k: the frame's index in the plan's frame sequence.
+            slot: also upsample the maps, into buffers of this slot number (a helper thread
+                alternates two slots; the maps stay valid until the slot is reused).
+        """
         R = _check_rotation(R)
+        if plan is not None and (self.blend != "last" or self.exposure != "none"):
+            raise ValueError("an overwrite plan needs blend='last' and exposure='none'")
+        boxes = self.footprint(R)
+        if not boxes:
+            return Prepared([], outside=True)
         Rt = R.T
-        parts = [(bx, self._planes(Rt, bx, f"map{slot}.{i}"))
-                 for i, bx in enumerate(self.footprint(R))]
-        return Prepared(parts)
+        parts = []
+        for bx in boxes:
+            if plan is None:
+                parts.append((self.coarse_maps(Rt, bx), [bx]))
+                continue
+            regions = plan.regions(k, bx)
+            if regions:
+                union = Box(min(b.r0 for b in regions), max(b.r1 for b in regions),
+                            min(b.c0 for b in regions), max(b.c1 for b in regions))
+                parts.append((self.coarse_maps(Rt, union), regions))
+        if slot is None:
+            return Prepared(parts)
+        return Prepared(parts, maps=[self.upsample(cm, f"slot{slot}.{i}")
+                                     for i, (cm, _) in enumerate(parts)])
 
     def add_prepared(self, frame: np.ndarray, prepared: Prepared) -> bool:
         """:meth:`add` with the geometry from :meth:`prepare`."""
         frame = self._check(frame)
-        if not prepared.parts:
+        if prepared.outside:
             self.frames_outside += 1
             return False
+        if not prepared.parts:  # everything this frame sees is repainted later (plan)
+            self.gains.append(1.0)
+            self.frames_added += 1
+            return True
         cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
+        up = prepared.maps if prepared.maps is not None else \
+            [self.upsample(cm, f"map{i}") for i, (cm, _) in enumerate(prepared.parts)]
+        maps = [(m, cm.box, boxes) for m, (cm, boxes) in zip(up, prepared.parts, strict=True)]
         g = 1.0
         if self.exposure == "match" and self.frames_added:
-            g = self._match_gain(prepared)
+            g = self._match_gain([(ub, m) for m, ub, _ in maps])
             if g != 1.0:
                 lut = np.empty((1, 256, 4), np.uint8)
                 lut[0, :, :3] = np.clip(np.arange(256) * g + 0.5, 0, 255)[:, None]
                 lut[0, :, 3] = np.arange(256)
                 cv2.LUT(self._src, lut, dst=self._src)
         self.gains.append(g)
-        if self.blend == "last":
-            for bx, m in prepared.parts:
-                # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
-                # fringe around the frame cv2 blends the frame with the existing panorama
-                # (antialiased edges; over empty panorama this gives premultiplied colour with
-                # partial alpha, which image() converts to straight alpha).
-                cv2.remap(self._src, m[0], m[1], cv2.INTER_LINEAR,
-                          dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
-                          borderMode=cv2.BORDER_TRANSPARENT)
-        else:
+        if self.blend == "mean":
             # cv2 rather than numpy: same float32 products, half the time (and no GIL)
             cv2.multiply(self._src, self._weight4, dst=self._srcf, dtype=cv2.CV_32F)
-            for bx, m in prepared.parts:
-                warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
-                cv2.remap(self._srcf, m[0], m[1], cv2.INTER_LINEAR, dst=warped,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
-                cv2.add(view, warped, dst=view)
+        for (mx, my), ub, boxes in maps:
+            for bx in boxes:
+                rows = slice(bx.r0 - ub.r0, bx.r1 - ub.r0)
+                cols = slice(bx.c0 - ub.c0, bx.c1 - ub.c0)
+                if self.blend == "last":
+                    # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the
+                    # 1 px fringe around the frame cv2 blends the frame with the existing
+                    # panorama (antialiased edges; over empty panorama this gives premultiplied
+                    # colour with partial alpha, which image() converts to straight alpha).
+                    cv2.remap(self._src, mx[rows, cols], my[rows, cols], cv2.INTER_LINEAR,
+                              dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
+                              borderMode=cv2.BORDER_TRANSPARENT)
+                else:
+                    warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
+                    cv2.remap(self._srcf, mx[rows, cols], my[rows, cols], cv2.INTER_LINEAR,
+                              dst=warped, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                    view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
+                    cv2.add(view, warped, dst=view)
         self.frames_added += 1
         self._coverage = None
         return True
 
-    def _match_gain(self, prepared: Prepared, step: int = 3) -> float:
+    def _match_gain(self, parts: list[tuple[Box, tuple[np.ndarray, np.ndarray]]],
+                    step: int = 3) -> float:
         """Least-squares gain ``<p, n> / <n, n>`` of the (already converted) frame against the
         panorama over their overlap, on every ``step``-th pixel; values >= 250 (clipped) are
         left out; 1 if the overlap is too small. Clamped to [0.5, 2]."""
         num = den = 0.0
         count = 0
-        for bx, m in prepared.parts:
+        for bx, m in parts:
             mx = np.ascontiguousarray(m[0][::step, ::step])
             my = np.ascontiguousarray(m[1][::step, ::step])
             new = cv2.remap(self._src, mx, my, cv2.INTER_LINEAR,
@@ -256,7 +314,7 @@ class Stitcher:
         out = []
         for bx in self.footprint(R):
             dst = np.zeros((bx.r1 - bx.r0, bx.c1 - bx.c0, 4), dtype=np.uint8)
-            mx, my = self._planes(Rt, bx, "warpmap")
+            mx, my = self.upsample(self.coarse_maps(Rt, bx), "warpmap")
             cv2.remap(self._src, mx, my, cv2.INTER_LINEAR, dst=dst,
                       borderMode=cv2.BORDER_TRANSPARENT)
             out.append((bx, dst))
@@ -342,30 +400,25 @@ class Stitcher:
         """``cv2.remap`` map ``(r1-r0, c1-c0, 2)`` float32 of frame (column, row) for a box.
 
         ``Rt`` is ``R^T`` (world -> body). The camera projection is evaluated exactly on a
-        coarse grid (every ``map_step`` panorama pixels on a fixed global grid, extended one
-        step beyond the box)
-        and upsampled bilinearly; the map is smooth, so this is accurate to ~0.01 frame pixels
-        (tested) at a fraction of the cost. Directions more than 80 degrees off the optical
-        axis get a sentinel far outside the frame, so they (and cells mixing them with valid
-        samples) are never sampled.
+        coarse grid (:meth:`coarse_maps`: every ``map_step`` panorama pixels on a fixed global
+        grid, extended one step beyond the box) and upsampled bilinearly (:meth:`upsample`);
+        the map is smooth, so this is accurate to ~0.01 frame pixels (tested) at a fraction of
+        the cost. Directions more than 80 degrees off the optical axis get a sentinel far
+        outside the frame, so they (and cells mixing them with valid samples) are never
+        sampled.
         """
-        mx, my = self._planes(Rt, bx, buffer)
+        mx, my = self.upsample(self.coarse_maps(Rt, bx), buffer)
         return np.stack([mx, my], axis=-1)
 
-    def _planes(self, Rt: np.ndarray, bx: Box,
-                buffer: str = "map") -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`maps` as two (r1-r0, c1-c0) float32 planes (column, row); views of reused
-        buffers named after ``buffer`` (valid until the next call with the same name)."""
+    def coarse_maps(self, Rt: np.ndarray, bx: Box) -> CoarseMaps:
+        """Frame (column, row) of the coarse global grid samples around box ``bx`` for
+        ``Rt = R^T`` (world -> body); fresh arrays (thread-safe)."""
         S = self.map_step
-        hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
         # coarse samples on the global grid (centres at S j + S/2), one step beyond the box
         jr0, jr1 = bx.r0 // S - 1, -(-bx.r1 // S) + 1
         jc0, jc1 = bx.c0 // S - 1, -(-bx.c1 // S) + 1
         jr, jc = jr1 - jr0 + 1, jc1 - jc0 + 1
         o = _GRID_PAD
-        cl, sl = self._cl[jr0 + o:jr1 + 1 + o], self._sl[jr0 + o:jr1 + 1 + o]
-        co, si = self._co[jc0 + o:jc1 + 1 + o], self._si[jc0 + o:jc1 + 1 + o]
-        dr, dc = bx.r0 - S * jr0, bx.c0 - S * jc0  # box origin in the upsampled grid
         cam = self.camera
         u = np.empty((jr, jc), dtype=np.float32)
         v = np.empty((jr, jc), dtype=np.float32)
@@ -388,7 +441,8 @@ class Stitcher:
             np.multiply(P[:, 0], inv, out=u)
             np.multiply(P[:, 1], inv, out=v)
         else:
-            cl, sl = cl[:, None], sl[:, None]
+            cl, sl = self._cl[jr0 + o:jr1 + 1 + o, None], self._sl[jr0 + o:jr1 + 1 + o, None]
+            co, si = self._co[jc0 + o:jc1 + 1 + o], self._si[jc0 + o:jc1 + 1 + o]
             x = cl * (Rt[0, 0] * co + Rt[0, 1] * si) + sl * Rt[0, 2]
             y = cl * (Rt[1, 0] * co + Rt[1, 1] * si) + sl * Rt[1, 2]
             z = cl * (Rt[2, 0] * co + Rt[2, 1] * si) + sl * Rt[2, 2]
@@ -400,10 +454,20 @@ class Stitcher:
         if any_bad:
             u[bad] = _SENTINEL
             v[bad] = _SENTINEL
+        return CoarseMaps(bx, u, v, bx.r0 - S * jr0, bx.c0 - S * jc0)
+
+    def upsample(self, cm: CoarseMaps, buffer: str = "map") -> tuple[np.ndarray, np.ndarray]:
+        """The box's full-resolution maps: two ``(r1-r0, c1-c0)`` float32 planes (frame column,
+        row), bilinear upsampling of ``cm``; views of reused buffers named after ``buffer``
+        (valid until the next call with the same name; one thread)."""
+        S = self.map_step
+        bx, dr, dc = cm.box, cm.dr, cm.dc
+        hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
         if S == 1:  # fresh arrays: no shared buffer
-            return u[dr:dr + hh, dc:dc + ww], v[dr:dr + hh, dc:dc + ww]
+            return cm.u[dr:dr + hh, dc:dc + ww], cm.v[dr:dr + hh, dc:dc + ww]
+        jr, jc = cm.u.shape
         out = []
-        for name, plane in (("x", u), ("y", v)):
+        for name, plane in (("x", cm.u), ("y", cm.v)):
             buf = self._buffer(f"{buffer}.{name}", (jr * S, jc * S))
             cv2.resize(plane, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
             out.append(buf[dr:dr + hh, dc:dc + ww])

@@ -1,0 +1,163 @@
+"""Overwrite plan for a batch stitch with ``blend="last"``: which pixels a later frame repaints.
+
+With the ``last`` blend a panorama pixel ends up with the value of the last frame that samples
+it fully (all four bilinear taps inside that frame), blended with whatever frames after that
+touch it at their 1 px fringe. Every earlier write of the pixel is lost. A batch stitch knows
+all orientations in advance, so it can skip those writes: for ``cell x cell`` pixel cells of
+the panorama the plan records the index of the last frame that covers the whole cell
+(``last_full``); frame ``k`` then only needs the cells with ``last_full <= k``
+(:meth:`OverwritePlan.regions`). A skipped pixel is repainted completely by frame
+``last_full > k``, whose sample does not depend on what was there, and every frame from
+``last_full`` on still writes it: the panorama is **bit-identical** to adding every frame in
+full (tested), at a fraction of the sampling work (a panning camera repaints ~80 % of each
+frame's footprint with the next frames).
+
+Coverage of a cell is tested at its corners (pixel-edge positions): a frame covers the cell if
+all four corners project at least ``margin_px`` inside the image. The image's inside is a convex
+cone for the pinhole camera (and nearly so for the angular one); a cell's sides are meridians
+(great circles) and parallels, which bow from the chord between two corners by less than 0.1 px
+for cells up to 64 px at the default resolution, and the stitcher's upsampled maps are within
+~0.01 px of exact, so a 1 px margin is safe. Only a window of cells around each frame's optical
+axis is tested; a frame whose view is larger than the window (rare: high latitudes) marks fewer
+cells, which costs speed, never correctness.
+
+Memory: the (H/cell, W/cell) int32 grid and per-chunk work arrays, independent of the number of
+frames. Cost: ~10-20 us per frame, vectorised over chunks of frames.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera
+from .projection import Projection
+from .stitcher import Box
+
+#: default cell size, panorama pixels (1920 wide: 60 x 30 cells)
+CELL_PX = 32
+#: frames evaluated together (bounds the work arrays: CHUNK x window cells)
+_CHUNK = 256
+
+
+@dataclass(frozen=True)
+class OverwritePlan:
+    """Per panorama cell, the last frame of a batch that samples the whole cell.
+
+    Attributes:
+        cell: cell size, panorama pixels (cell ``(i, j)`` = rows ``[i c, (i+1) c)``, columns
+            ``[j c, (j+1) c)``, clipped to the panorama).
+        last_full: ``(ceil(H / c), ceil(W / c))`` int32, index into the batch's frame sequence
+            of the last frame covering the cell completely, -1 if none does.
+        merge_px: two consecutive cell rows of a frame's region are written with one remap if
+            that adds fewer than this many pixels (a cv2 call costs about as much as ~2000 px).
+    """
+
+    cell: int
+    last_full: np.ndarray
+    merge_px: int = 2048
+
+    @property
+    def frames_hiding(self) -> int:
+        """Number of distinct frames that are the last full cover of some cell."""
+        return int(np.unique(self.last_full[self.last_full >= 0]).size)
+
+    def regions(self, k: int, box: Box) -> list[Box]:
+        """The parts of ``box`` (panorama pixels, within the panorama) that frame ``k`` of the
+        batch must still write: cells no later frame covers completely. Consecutive cell rows
+        are merged into one box when that adds fewer than ``merge_px`` pixels. Empty if every
+        pixel of ``box`` is repainted later."""
+        c = self.cell
+        i0, i1 = box.r0 // c, (box.r1 - 1) // c + 1
+        j0, j1 = box.c0 // c, (box.c1 - 1) // c + 1
+        need = self.last_full[i0:i1, j0:j1] <= k
+        rows = np.flatnonzero(need.any(axis=1))
+        if rows.size == 0:
+            return []
+        sub = need[rows]
+        first = sub.argmax(axis=1)
+        last = sub.shape[1] - sub[:, ::-1].argmax(axis=1)
+        out: list[list[int]] = []
+        for i, a, b in zip(rows.tolist(), first.tolist(), last.tolist(), strict=True):
+            r0, r1 = max(box.r0, (i0 + i) * c), min(box.r1, (i0 + i + 1) * c)
+            c0, c1 = max(box.c0, (j0 + a) * c), min(box.c1, (j0 + b) * c)
+            if out and out[-1][1] == r0:
+                p = out[-1]
+                m0, m1 = min(p[2], c0), max(p[3], c1)
+                extra = (r1 - p[0]) * (m1 - m0) - (p[1] - p[0]) * (p[3] - p[2]) \
+                    - (r1 - r0) * (c1 - c0)
+                if extra < self.merge_px:
+                    out[-1] = [p[0], r1, m0, m1]
+                    continue
+            out.append([r0, r1, c0, c1])
+        return [Box(*o) for o in out]
+
+
+def plan_overwrites(projection: Projection, camera: Camera, R: np.ndarray,
+                    cell: int = CELL_PX, margin_px: float = 1.0) -> OverwritePlan:
+    """Build the :class:`OverwritePlan` of a batch.
+
+    Args:
+        projection: the panorama projection (pixel <-> world direction).
+        camera: the camera model (body frame: looks along +x).
+        R: (K, 3, 3) body -> world rotation of each frame, in the order they will be added.
+        cell: cell size, panorama pixels.
+        margin_px: how far inside the image (frame pixels) a cell's corners must project.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise ValueError(f"expected (K, 3, 3) rotations, got {R.shape}")
+    cell = int(cell)
+    if cell < 1:
+        raise ValueError(f"cell must be >= 1 pixel, got {cell}")
+    P = projection
+    H, W = P.height, P.width
+    nr, nc = -(-H // cell), -(-W // cell)
+    last_full = np.full(nr * nc, -1, dtype=np.int32)
+    K = R.shape[0]
+    if K == 0:
+        return OverwritePlan(cell, last_full.reshape(nr, nc))
+    # cell corners: pixel-edge positions; column lattice index j (mod nc) is at min(j c, W)
+    lat = P.row_to_lat(np.minimum(np.arange(nr + 1) * cell, H).astype(np.float64))
+    lon = P.col_to_lon(np.minimum(np.arange(nc) * cell, W).astype(np.float64))
+    cl, sl = np.cos(lat).astype(np.float32), np.sin(lat).astype(np.float32)
+    co, so = np.cos(lon).astype(np.float32), np.sin(lon).astype(np.float32)
+    # window of cells around the optical axis (body +x): cells fully seen lie within the
+    # largest off-axis angle of the image border
+    half = float(np.arccos(np.clip(camera.border_rays(8)[:, 0], -1.0, 1.0)).max())
+    axis = R[:, :, 0]
+    lat_a = np.arcsin(np.clip(axis[:, 2], -1.0, 1.0))
+    lon_a = np.arctan2(axis[:, 1], axis[:, 0])
+    lat_lo = np.clip(lat_a - half, -P.max_lat, P.max_lat)
+    lat_hi = np.clip(lat_a + half, -P.max_lat, P.max_lat)
+    rows_needed = (P.lat_to_row(lat_lo) - P.lat_to_row(lat_hi)) / cell + 2.0
+    cos_edge = np.cos(np.minimum(np.abs(lat_a) + half, math.radians(85.0)))
+    cols_needed = W * 2.0 * half / cos_edge / (2.0 * math.pi) / cell + 2.0
+    wr = int(min(nr, math.ceil(float(np.quantile(rows_needed, 0.9)))))
+    wc = int(min(nc, math.ceil(float(np.quantile(cols_needed, 0.9)))))
+    row_c = P.lat_to_row(np.clip(lat_a, -P.max_lat, P.max_lat)) / cell
+    col_c = P.lon_to_col(lon_a) / cell
+    i0 = np.clip(np.round(row_c - wr / 2.0).astype(np.int64), 0, nr - wr)
+    j0 = np.round(col_c - wc / 2.0).astype(np.int64)
+    ar_r, ar_c = np.arange(wr + 1), np.arange(wc + 1)
+    Rt = np.ascontiguousarray(np.transpose(R, (0, 2, 1))).astype(np.float32)
+    for s in range(0, K, _CHUNK):
+        e = min(K, s + _CHUNK)
+        ii = i0[s:e, None] + ar_r  # (k, wr+1) lattice rows
+        jj = (j0[s:e, None] + ar_c) % nc  # (k, wc+1) lattice columns
+        c_l, s_l = cl[ii][:, :, None], sl[ii][:, :, None]
+        c_o, s_o = co[jj][:, None, :], so[jj][:, None, :]
+        m = Rt[s:e]
+        d = np.empty((e - s, wr + 1, wc + 1, 3), dtype=np.float32)
+        for a in range(3):  # body = R^T d_w, d_w = (cos lat cos lon, cos lat sin lon, sin lat)
+            d[..., a] = c_l * (m[:, a, 0, None, None] * c_o + m[:, a, 1, None, None] * s_o) \
+                + m[:, a, 2, None, None] * s_l
+        ins = camera.inside(d, margin_px)
+        full = ins[:, :-1, :-1] & ins[:, 1:, :-1] & ins[:, :-1, 1:] & ins[:, 1:, 1:]
+        k, a, b = np.nonzero(full)
+        if k.size:
+            flat = ii[k, a] * nc + jj[k, b]
+            np.maximum.at(last_full, flat, (k + s).astype(np.int32))
+    return OverwritePlan(cell, last_full.reshape(nr, nc))
