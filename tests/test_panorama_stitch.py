@@ -218,12 +218,13 @@ def test_slerp_between_trajectory_samples():
     assert yaw == pytest.approx(10.0)
 
 
-def test_iter_frames_course_layout_is_exact_and_blocked():
+@pytest.mark.parametrize("read_ahead", [False, True])
+def test_iter_frames_course_layout_is_exact_and_blocked(read_ahead):
     rng = np.random.default_rng(0)
     store = rng.integers(0, 255, (24, 32, 3, 150), dtype=np.uint8)
     view = np.moveaxis(store, -1, 0)
     idx = np.array([0, 3, 63, 64, 65, 100, 149])
-    got = list(iter_frames(view, idx, block=64))
+    got = [(k, f.copy()) for k, f in iter_frames(view, idx, block=64, read_ahead=read_ahead)]
     assert [k for k, _ in got] == list(idx)
     for k, f in got:
         assert f.flags.c_contiguous
@@ -255,14 +256,18 @@ def test_frame_reader_random_access():
     rng = np.random.default_rng(1)
     store = rng.integers(0, 255, (12, 16, 3, 100), dtype=np.uint8)
     view = np.moveaxis(store, -1, 0)
-    reader = FrameReader(view, block=16)
-    for k in (0, 1, 15, 16, 99, 40, 3):  # in order, across blocks and backwards
-        f = reader[k]
-        assert f.flags.c_contiguous
-        np.testing.assert_array_equal(f, view[k])
-    with pytest.raises(IndexError):
-        reader[100]
-    assert len(reader) == 100
+    for read_ahead in (False, True):
+        reader = FrameReader(view, block=16, read_ahead=read_ahead)
+        # in order, across blocks, onto the read-ahead block, past it and backwards
+        for k in (0, 1, 15, 16, 32, 99, 40, 41, 56, 3):
+            f = reader[k]
+            assert f.flags.c_contiguous
+            np.testing.assert_array_equal(f, view[k])
+        with pytest.raises(IndexError):
+            reader[100]
+        assert len(reader) == 100
+        reader.close()
+        np.testing.assert_array_equal(reader[7], view[7])  # still readable, synchronously
 
 
 def test_exposure_matching_removes_gain_steps(world):

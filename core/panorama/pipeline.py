@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -82,11 +82,15 @@ class FrameReader:
     For the course's ``(H, W, 3, K)`` layout (seen as a ``(K, H, W, 3)`` view) the block of
     ``block`` frames containing the requested one is transposed once and kept (one block of
     memory), so reading frames in order costs one sequential pass over the stack instead of
-    a strided gather per frame. Other layouts are returned as they are (copied only if not
+    a strided gather per frame. With ``read_ahead`` the next block is transposed on a helper
+    thread while the current one is used (one ``cv2.transpose`` call per block, which releases
+    the GIL: the transposition runs on the second core; memory two blocks); call
+    :meth:`close` when done. Other layouts are returned as they are (copied only if not
     contiguous). ``reader[k]`` is valid until the next access to another block.
     """
 
-    def __init__(self, frames: np.ndarray, block: int = FRAME_BLOCK) -> None:
+    def __init__(self, frames: np.ndarray, block: int = FRAME_BLOCK,
+                 read_ahead: bool = False) -> None:
         if frames.ndim != 4 or frames.shape[3] != 3:
             raise DataError("frames", f"expected (K, H, W, 3), got {frames.shape}")
         self.frames = frames
@@ -98,9 +102,16 @@ class FrameReader:
         self._flat = course.reshape(-1, K) if self._transposed else None
         self._start = -1
         self._blk: np.ndarray | None = None
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="frame-read-ahead") \
+            if read_ahead and self._transposed else None
+        self._ahead: tuple[int, Future[np.ndarray]] | None = None
 
     def __len__(self) -> int:
         return int(self.frames.shape[0])
+
+    def _transpose(self, start: int) -> np.ndarray:
+        stop = min(start + self.block, len(self))
+        return cv2.transpose(self._flat[:, start:stop])  # (stop-start, H*W*3)
 
     def __getitem__(self, k: int) -> np.ndarray:
         k = int(k)
@@ -110,25 +121,42 @@ class FrameReader:
             f = self.frames[k]
             return f if f.flags.c_contiguous else np.ascontiguousarray(f)
         if self._blk is None or not self._start <= k < self._start + self._blk.shape[0]:
+            ahead, self._ahead = self._ahead, None
+            if ahead is not None and ahead[0] == k:
+                self._blk = ahead[1].result()
+            else:
+                self._blk = self._transpose(k)
             self._start = k
-            stop = min(k + self.block, len(self))
-            self._blk = cv2.transpose(self._flat[:, k:stop])  # (stop-k, H*W*3)
+            nxt = k + self._blk.shape[0]
+            if self._pool is not None and nxt < len(self):
+                self._ahead = (nxt, self._pool.submit(self._transpose, nxt))
         return self._blk[k - self._start].reshape(self.frames.shape[1:])
+
+    def close(self) -> None:
+        """Stop the read-ahead thread (a no-op without read-ahead)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._ahead = None
 
 
 def iter_frames(frames: np.ndarray, indices: np.ndarray | None = None,
-                block: int = FRAME_BLOCK) -> Iterator[tuple[int, np.ndarray]]:
+                block: int = FRAME_BLOCK,
+                read_ahead: bool = False) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(k, frame)`` with ``frame`` a C-contiguous ``(H, W, 3)`` uint8 array.
 
     ``frames`` is ``(K, H, W, 3)``; if it is the course's ``(H, W, 3, K)`` array seen through
-    a transposed view, frames are transposed ``block`` at a time (memory: one block), never
-    the whole stack (see :class:`FrameReader`). ``indices`` (increasing) selects frames
-    (default: all).
+    a transposed view, frames are transposed ``block`` at a time (memory: one block, two with
+    ``read_ahead``), never the whole stack (see :class:`FrameReader`). ``indices``
+    (increasing) selects frames (default: all).
     """
-    reader = FrameReader(frames, block)
+    reader = FrameReader(frames, block, read_ahead=read_ahead)
     idx = np.arange(len(reader)) if indices is None else np.asarray(indices, dtype=np.int64)
-    for k in idx:
-        yield int(k), reader[int(k)]
+    try:
+        for k in idx:
+            yield int(k), reader[int(k)]
+    finally:
+        reader.close()
 
 
 @dataclass(frozen=True)
@@ -203,7 +231,7 @@ def stitch(stitcher: Stitcher, camera: Camera, orientations: FrameOrientations,
         pending = None
         if pool is not None and idx.size:
             pending = pool.submit(stitcher.prepare, orientations.R[idx[0]], plan, 0, 0)
-        for n, (k, frame) in enumerate(iter_frames(camera.frames, idx)):
+        for n, (k, frame) in enumerate(iter_frames(camera.frames, idx, read_ahead=True)):
             if pool is not None:
                 prepared = pending.result()
                 if n + 1 < idx.size:
