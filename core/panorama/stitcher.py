@@ -21,6 +21,7 @@ leaves no holes by construction; memory is the panorama plus one frame footprint
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -67,14 +68,14 @@ class Box:
 class CoarseMaps:
     """Frame coordinates on the coarse global grid around one footprint box (see
     :meth:`Stitcher.coarse_maps`): ``u``, ``v`` (jr, jc) float32 frame column and row at
-    panorama pixels ``S j + S/2`` (``S`` = map step), ``box`` the panorama pixels they cover,
-    ``dr``, ``dc`` the box origin in the upsampled grid."""
+    panorama pixels ``S j + S/2`` (``S`` = map step) for global grid indices ``j`` from
+    ``jr0`` (rows) and ``jc0`` (columns); ``box`` the panorama pixels they cover."""
 
     box: Box
     u: np.ndarray
     v: np.ndarray
-    dr: int
-    dc: int
+    jr0: int
+    jc0: int
 
 
 @dataclass(frozen=True)
@@ -85,8 +86,8 @@ class Prepared:
 
     parts: list[tuple[CoarseMaps, list[Box]]]
     outside: bool = False
-    #: per part the upsampled maps, if :meth:`Stitcher.prepare` was given a buffer slot
-    maps: list[tuple[np.ndarray, np.ndarray]] | None = None
+    #: per part and box the upsampled maps, if :meth:`Stitcher.prepare` was given a slot
+    maps: list[list[tuple[np.ndarray, np.ndarray]]] | None = None
 
 
 class Stitcher:
@@ -221,8 +222,9 @@ class Stitcher:
                 parts.append((self.coarse_maps(Rt, union), regions))
         if slot is None:
             return Prepared(parts)
-        return Prepared(parts, maps=[self.upsample(cm, f"slot{slot}.{i}")
-                                     for i, (cm, _) in enumerate(parts)])
+        return Prepared(parts, maps=[[self.upsample(cm, f"slot{slot}.{i}.{j}", b)
+                                      for j, b in enumerate(boxes)]
+                                     for i, (cm, boxes) in enumerate(parts)])
 
     def add_prepared(self, frame: np.ndarray, prepared: Prepared) -> bool:
         """:meth:`add` with the geometry from :meth:`prepare`."""
@@ -235,12 +237,12 @@ class Stitcher:
             self.frames_added += 1
             return True
         cv2.cvtColor(frame, cv2.COLOR_RGB2RGBA, dst=self._src)
-        up = prepared.maps if prepared.maps is not None else \
-            [self.upsample(cm, f"map{i}") for i, (cm, _) in enumerate(prepared.parts)]
-        maps = [(m, cm.box, boxes) for m, (cm, boxes) in zip(up, prepared.parts, strict=True)]
+        match = self.exposure == "match" and self.frames_added > 0
+        writes = self._writes(prepared, materialise=match)
         g = 1.0
-        if self.exposure == "match" and self.frames_added:
-            g = self._match_gain([(ub, m) for m, ub, _ in maps])
+        if match:
+            writes = list(writes)
+            g = self._match_gain(writes)
             if g != 1.0:
                 lut = np.empty((1, 256, 4), np.uint8)
                 lut[0, :, :3] = np.clip(np.arange(256) * g + 0.5, 0, 255)[:, None]
@@ -250,27 +252,35 @@ class Stitcher:
         if self.blend == "mean":
             # cv2 rather than numpy: same float32 products, half the time (and no GIL)
             cv2.multiply(self._src, self._weight4, dst=self._srcf, dtype=cv2.CV_32F)
-        for (mx, my), ub, boxes in maps:
-            for bx in boxes:
-                rows = slice(bx.r0 - ub.r0, bx.r1 - ub.r0)
-                cols = slice(bx.c0 - ub.c0, bx.c1 - ub.c0)
-                if self.blend == "last":
-                    # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the
-                    # 1 px fringe around the frame cv2 blends the frame with the existing
-                    # panorama (antialiased edges; over empty panorama this gives premultiplied
-                    # colour with partial alpha, which image() converts to straight alpha).
-                    cv2.remap(self._src, mx[rows, cols], my[rows, cols], cv2.INTER_LINEAR,
-                              dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
-                              borderMode=cv2.BORDER_TRANSPARENT)
-                else:
-                    warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
-                    cv2.remap(self._srcf, mx[rows, cols], my[rows, cols], cv2.INTER_LINEAR,
-                              dst=warped, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-                    view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
-                    cv2.add(view, warped, dst=view)
+        for bx, (mx, my) in writes:
+            if self.blend == "last":
+                # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
+                # fringe around the frame cv2 blends the frame with the existing panorama
+                # (antialiased edges; over empty panorama this gives premultiplied colour with
+                # partial alpha, which image() converts to straight alpha).
+                cv2.remap(self._src, mx, my, cv2.INTER_LINEAR,
+                          dst=self._rgba[bx.r0:bx.r1, bx.c0:bx.c1],
+                          borderMode=cv2.BORDER_TRANSPARENT)
+            else:
+                warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
+                cv2.remap(self._srcf, mx, my, cv2.INTER_LINEAR, dst=warped,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
+                cv2.add(view, warped, dst=view)
         self.frames_added += 1
         self._coverage = None
         return True
+
+    def _writes(self, prepared: Prepared, materialise: bool
+                ) -> Iterator[tuple[Box, tuple[np.ndarray, np.ndarray]]]:
+        """``(box, maps)`` of every box to write; maps from the slot or upsampled here (into
+        one reused buffer, or one per part if the caller keeps them all: ``materialise``)."""
+        for i, (cm, boxes) in enumerate(prepared.parts):
+            for j, bx in enumerate(boxes):
+                if prepared.maps is not None:
+                    yield bx, prepared.maps[i][j]
+                else:
+                    yield bx, self.upsample(cm, f"map{i}.{j}" if materialise else "map", bx)
 
     def _match_gain(self, parts: list[tuple[Box, tuple[np.ndarray, np.ndarray]]],
                     step: int = 3) -> float:
@@ -454,22 +464,33 @@ class Stitcher:
         if any_bad:
             u[bad] = _SENTINEL
             v[bad] = _SENTINEL
-        return CoarseMaps(bx, u, v, bx.r0 - S * jr0, bx.c0 - S * jc0)
+        return CoarseMaps(bx, u, v, jr0, jc0)
 
-    def upsample(self, cm: CoarseMaps, buffer: str = "map") -> tuple[np.ndarray, np.ndarray]:
-        """The box's full-resolution maps: two ``(r1-r0, c1-c0)`` float32 planes (frame column,
-        row), bilinear upsampling of ``cm``; views of reused buffers named after ``buffer``
-        (valid until the next call with the same name; one thread)."""
+    def upsample(self, cm: CoarseMaps, buffer: str = "map",
+                 box: Box | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Full-resolution maps of ``box`` (default ``cm.box``; must lie inside it): two
+        ``(r1-r0, c1-c0)`` float32 planes (frame column, row), bilinear upsampling of the part
+        of ``cm`` around the box. The grid is global, so the values do not depend on which
+        coarse block they come from. Views of reused buffers named after ``buffer`` (valid
+        until the next call with the same name; one thread)."""
         S = self.map_step
-        bx, dr, dc = cm.box, cm.dr, cm.dc
+        bx = cm.box if box is None else box
         hh, ww = bx.r1 - bx.r0, bx.c1 - bx.c0
-        if S == 1:  # fresh arrays: no shared buffer
-            return cm.u[dr:dr + hh, dc:dc + ww], cm.v[dr:dr + hh, dc:dc + ww]
-        jr, jc = cm.u.shape
+        if S == 1:  # coarse sample j is pixel j: views of the coarse arrays, no buffer
+            rows = slice(bx.r0 - cm.jr0, bx.r1 - cm.jr0)
+            cols = slice(bx.c0 - cm.jc0, bx.c1 - cm.jc0)
+            return cm.u[rows, cols], cm.v[rows, cols]
+        jr0, jr1 = bx.r0 // S - 1, -(-bx.r1 // S) + 1
+        jc0, jc1 = bx.c0 // S - 1, -(-bx.c1 // S) + 1
+        rows = slice(jr0 - cm.jr0, jr1 - cm.jr0 + 1)
+        cols = slice(jc0 - cm.jc0, jc1 - cm.jc0 + 1)
+        jr, jc = jr1 - jr0 + 1, jc1 - jc0 + 1
+        dr, dc = bx.r0 - S * jr0, bx.c0 - S * jc0
         out = []
         for name, plane in (("x", cm.u), ("y", cm.v)):
             buf = self._buffer(f"{buffer}.{name}", (jr * S, jc * S))
-            cv2.resize(plane, (jc * S, jr * S), dst=buf, interpolation=cv2.INTER_LINEAR)
+            cv2.resize(plane[rows, cols], (jc * S, jr * S), dst=buf,
+                       interpolation=cv2.INTER_LINEAR)
             out.append(buf[dr:dr + hh, dc:dc + ww])
         return out[0], out[1]
 
