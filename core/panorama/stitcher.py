@@ -16,6 +16,11 @@ see stay untouched, the 1 px fringe is blended with what is there), with
 ``blend="mean"`` as premultiplied ``(w r, w g, w b, w)`` added to float accumulators, ``w``
 the tent weight ``(1-|x|)(1-|y|)`` of the distance from the frame centre. Inverse mapping
 leaves no holes by construction; memory is the panorama plus one frame footprint.
+
+A batch stitch (:func:`core.panorama.pipeline.stitch`) with ``blend="last"`` passes an
+overwrite plan (:mod:`core.panorama.visibility`) to :meth:`Stitcher.prepare`, so each frame
+writes only what no later frame repaints completely: the same panorama, bit for bit, for a
+fraction of the sampling.
 """
 
 from __future__ import annotations
