@@ -32,6 +32,8 @@ from core.panorama import (
     render_camera_frames,
     stitch,
 )
+from core.panorama.pipeline import rotations_from_matrices
+from core.panorama.quality import masked_psnr, world_reference
 from core.synthetic import load_world_image, make_rig
 
 
@@ -48,21 +50,6 @@ def _peak_mb(proj, blend: str, cam: Camera, ori, n: int) -> float:
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
     return peak / 2**20
-
-
-def _psnr(rgba: np.ndarray, ref: np.ndarray) -> float:
-    m = rgba[..., 3] == 255
-    err = float(np.mean((rgba[..., :3][m].astype(np.float64) - ref[m]) ** 2))
-    return 10.0 * math.log10(255.0**2 / err) if err > 0 else math.inf
-
-
-def _ground_truth(world: np.ndarray, proj) -> np.ndarray:
-    """The world image sampled (bilinearly) at the projection's pixel directions."""
-    W = Equirectangular(world.shape[1], world.shape[0])
-    col, row = W.to_pixel(proj.directions(np.float64))
-    pad = np.concatenate([world[:, -2:], world, world[:, :2]], axis=1)
-    return cv2.remap(pad, (col - 0.5 + 2).astype(np.float32), (row - 0.5).astype(np.float32),
-                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
 
 
 def splat_baseline(frames: np.ndarray, R: np.ndarray, width: int) -> float:
@@ -116,18 +103,18 @@ def main() -> None:
           f"{'x splat':>7s} {'cpu f/s':>7s} {'MB@200':>6s} {'MB@all':>6s} {'coverage':>8s} "
           f"{'PSNR clean':>10s} {'PSNR noisy':>10s} {'fps course':>10s}")
     for proj in (Equirectangular(args.width), Cylindrical(args.width)):
-        gt = _ground_truth(world, proj)
+        gt = world_reference(world, proj)
         for blend in ("last", "mean"):
             st = Stitcher(proj, blend=blend)
             cam = Camera("bench", cam_ts, clean)
             c0 = time.process_time()
             rep = stitch(st, cam, ori)
             cpu_fps = rep.frames_used / (time.process_time() - c0)
-            psnr_clean = _psnr(st.image(), gt)
+            psnr_clean = masked_psnr(st.image(), gt)
             mem = [_peak_mb(proj, blend, cam, ori, n) for n in (200, args.frames)]
             st2 = Stitcher(proj, blend=blend)
             rep2 = stitch(st2, Camera("bench", cam_ts, noisy), ori)
-            psnr_noisy = _psnr(st2.image(), gt)
+            psnr_noisy = masked_psnr(st2.image(), gt)
             print(f"{proj.name:12s} {blend:5s} {rep.frames_used:6d} {rep.stitch_seconds:8.2f} "
                   f"{rep.frames_per_second:8.0f} {rep.frames_per_second / base:7.2f} "
                   f"{cpu_fps:7.0f} {mem[0]:6.1f} {mem[1]:6.1f} {rep.coverage:8.3f} "
@@ -138,22 +125,36 @@ def main() -> None:
         st = Stitcher(Equirectangular(args.width), blend=blend, exposure="match")
         rep = stitch(st, Camera("bench", cam_ts, noisy), ori)
         img = st.image()
-        gt = _ground_truth(world, st.projection)
-        m = img[..., 3] == 255
-        a = img[..., :3][m].astype(np.float64)
-        g = float((a * gt[m]).sum() / (a * a).sum())
-        fitted = 10 * math.log10(255.0**2 / float(np.mean((g * a - gt[m]) ** 2)))
-        print(f"exposure match, spherical {blend}, noisy frames: PSNR {_psnr(img, gt):.2f} dB, "
-              f"{fitted:.2f} dB after a global gain ({g:.3f}); {rep.frames_per_second:.0f} "
-              "frames/s")
+        gt = world_reference(world, st.projection)
+        print(f"exposure match, spherical {blend}, noisy frames: PSNR "
+              f"{masked_psnr(img, gt):.2f} dB, {masked_psnr(img, gt, fit_gain=True):.2f} dB "
+              f"after a global gain; {rep.frames_per_second:.0f} frames/s")
     # a rotation error of a few degrees lowers PSNR clearly
     proj = Equirectangular(args.width)
-    gt = _ground_truth(world, proj)
+    gt = world_reference(world, proj)
     err = Q.to_matrix(Q.from_rotvec(np.array([0.0, 0.0, math.radians(3.0)])))
     st = Stitcher(proj)
     for k in range(args.frames):
         st.add(clean[k], ori.R[k] @ err)
-    print(f"\nPSNR with a 3 deg yaw error (spherical, last): {_psnr(st.image(), gt):.2f} dB")
+    print(f"\nPSNR with a 3 deg yaw error (spherical, last): {masked_psnr(st.image(), gt):.2f} dB")
+    # the quality figure: the embedded rig stitched with its own VICON rotations
+    rig0 = make_rig(seed=0)
+    cam0 = rig0.camera
+    ori_v = rotations_from_matrices(cam0.ts, rig0.vicon.ts, rig0.vicon.rots)
+    ori_t = frame_orientations(cam0.ts, rig0.truth.ts, rig0.truth.quat)
+    clean0 = render_camera_frames(world, ori_t.R, noise_std=0.0, exposure_jitter=0.0)
+    print(f"\nembedded rig (seed 0, {len(cam0)} frames) with its VICON rotations "
+          f"({ori_v.n_used} frames inside VICON's range), spherical 1920x960, PSNR dB "
+          "(after one global gain):")
+    for name, frames in (("noise-free frames", clean0), ("the rig's frames", cam0.frames)):
+        row = []
+        for blend, exposure in (("last", "none"), ("mean", "none"), ("mean", "match")):
+            st = Stitcher(proj, blend=blend, exposure=exposure)
+            stitch(st, Camera("rig", cam0.ts, frames), ori_v)
+            img = st.image()
+            row.append(f"{blend}/{exposure} {masked_psnr(img, gt):.2f} "
+                       f"({masked_psnr(img, gt, fit_gain=True):.2f})")
+        print(f"  {name:18s} " + "   ".join(row))
     print("'fps course' = frames read from the course's (H, W, 3, K) layout (block transposed);"
           " 'cpu f/s' = frames per CPU second of this process (all threads); MB@n = peak numpy "
           "memory of the stitcher over the first n frames")

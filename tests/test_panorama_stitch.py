@@ -24,6 +24,7 @@ from core.panorama import (
     render_view,
     stitch,
 )
+from core.panorama.quality import masked_psnr, world_reference
 from core.synthetic import load_world_image
 
 
@@ -40,9 +41,7 @@ def _sweep(k: int = 120) -> np.ndarray:
 
 
 def _psnr(rgba: np.ndarray, ref: np.ndarray) -> float:
-    m = rgba[..., 3] == 255
-    err = np.mean((rgba[..., :3][m].astype(float) - ref[m].astype(float)) ** 2)
-    return 10 * math.log10(255.0**2 / err)
+    return masked_psnr(rgba, ref)
 
 
 @pytest.fixture(scope="module")
@@ -280,7 +279,8 @@ def test_exposure_matching_removes_gain_steps(world):
         s = Stitcher(Equirectangular(world.shape[1]), exposure=exposure)
         for f, r in zip(frames, R, strict=True):
             s.add(f, r)
-        psnr[exposure] = _psnr(s.image(), world)
+        # after one global gain: only the seams count
+        psnr[exposure] = masked_psnr(s.image(), world, fit_gain=True)
         if exposure == "match":
             g = np.array(s.gains)
             assert g[0] == 1.0
@@ -289,3 +289,55 @@ def test_exposure_matching_removes_gain_steps(world):
     assert psnr["match"] > psnr["none"] + 5.0
     with pytest.raises(ValueError):
         Stitcher(exposure="auto")
+
+
+def test_exposure_matching_outputs_the_mean_exposure_not_the_first_frames(world):
+    """The first frame is 15 % dark, the others vary around the true exposure: the matched
+    panorama comes out at the frames' geometric-mean exposure (close to the truth), not at
+    the first frame's."""
+    R = _sweep(60)
+    frames = render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+    e = np.exp(np.random.default_rng(4).normal(0.0, 0.04, 60))
+    e[0] = 0.85
+    for k in range(60):
+        frames[k] = np.clip(frames[k] * e[k] + 0.5, 0, 255).astype(np.uint8)
+    s = Stitcher(Equirectangular(world.shape[1]), blend="mean", exposure="match")
+    for f, r in zip(frames, R, strict=True):
+        s.add(f, r)
+    img = s.image()
+    m = (img[..., 3] == 255) & np.all(world < 200, axis=-1)  # no clipped pixels
+    brightness = float(img[..., :3][m].astype(float).sum() / world[m].astype(float).sum())
+    expected = float(np.exp(np.mean(np.log(e))))
+    assert brightness == pytest.approx(expected, abs=0.02)
+    assert abs(brightness - e[0]) > 0.1
+    assert s.output_gain == pytest.approx(expected / e[0], rel=0.02)
+    held = Stitcher(Equirectangular(world.shape[1]), blend="mean", exposure="none")
+    assert held.output_gain == 1.0
+
+
+def test_vicon_rotations_on_the_embedded_rig_reach_40db(world):
+    """The quality figure of issue 3: the embedded rig stitched with its (noisy, gappy) VICON
+    rotations is >= 40 dB against the world image on noise-free frames, for both blends; on
+    the rig's own noisy, exposure-varying frames the mean blend with exposure matching is the
+    best setting and far above the plain last blend."""
+    from core.panorama.pipeline import rotations_from_matrices
+    from core.synthetic import make_rig
+
+    rig = make_rig(seed=0)
+    cam = rig.camera
+    ori = rotations_from_matrices(cam.ts, rig.vicon.ts, rig.vicon.rots)
+    assert ori.n_used > 0.95 * len(cam)
+    truth = frame_orientations(cam.ts, rig.truth.ts, rig.truth.quat)
+    gt = world_reference(world, Equirectangular(1920))
+    clean = render_camera_frames(world, truth.R, noise_std=0.0, exposure_jitter=0.0)
+    got = {}
+    for frames_name, frames in (("clean", clean), ("rig", cam.frames)):
+        for blend, exposure in (("last", "none"), ("mean", "none"), ("mean", "match")):
+            st = Stitcher(Equirectangular(1920), blend=blend, exposure=exposure)
+            stitch(st, Camera("rig", cam.ts, frames), ori)
+            got[frames_name, blend, exposure] = masked_psnr(st.image(), gt)
+    assert got["clean", "last", "none"] >= 40.0, got
+    assert got["clean", "mean", "none"] >= 40.0, got
+    best = max((v, k) for k, v in got.items() if k[0] == "rig")[1]
+    assert best == ("rig", "mean", "match"), got
+    assert got["rig", "mean", "match"] > got["rig", "last", "none"] + 5.0, got

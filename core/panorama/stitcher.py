@@ -105,8 +105,11 @@ class Stitcher:
         blend: ``"last"`` (the last frame wins, bilinear sample) or ``"mean"`` (weighted mean,
             weight falls linearly to 0 at the frame border, so seams soften).
         exposure: ``"none"`` or ``"match"``: scale each frame by the least-squares gain that
-            matches it to the panorama over their overlap (auto-exposure differences; the
-            panorama keeps the first frame's exposure). Costs one extra sampling per frame.
+            matches it to the panorama over their overlap (auto-exposure differences). The
+            panorama is held at the first frame's exposure and output (:meth:`image`,
+            :meth:`preview`) at the frames' geometric-mean exposure, ``exp(-mean log g_k)``
+            times the held values (:attr:`output_gain`), since a single frame's exposure may
+            be off by the full jitter. Costs one extra sampling per frame.
 
     Thread safety: one writer at a time (the app's worker thread); ``image()`` / ``preview()``
     may be called between ``add`` calls from the same thread or under the caller's lock.
@@ -248,11 +251,7 @@ class Stitcher:
         if match:
             writes = list(writes)
             g = self._match_gain(writes)
-            if g != 1.0:
-                lut = np.empty((1, 256, 4), np.uint8)
-                lut[0, :, :3] = np.clip(np.arange(256) * g + 0.5, 0, 255)[:, None]
-                lut[0, :, 3] = np.arange(256)
-                cv2.LUT(self._src, lut, dst=self._src)
+            _scale_rgb(self._src, g)
         self.gains.append(g)
         if self.blend == "mean":
             # cv2 rather than numpy: same float32 products, half the time (and no GIL)
@@ -291,7 +290,9 @@ class Stitcher:
                     step: int = 3) -> float:
         """Least-squares gain ``<p, n> / <n, n>`` of the (already converted) frame against the
         panorama over their overlap, on every ``step``-th pixel; values >= 250 (clipped) are
-        left out; 1 if the overlap is too small. Clamped to [0.5, 2]."""
+        left out; 1 if the overlap is too small. Clamped to [0.5, 2]. (Weighting the pixels by
+        the panorama's accumulated weight was tried: -0.4 to +0.6 dB on four synthetic
+        sequences, so not kept.)"""
         num = den = 0.0
         count = 0
         for bx, m in parts:
@@ -518,11 +519,20 @@ class Stitcher:
         return u.astype(np.float32), v.astype(np.float32)
 
     # --- output ----------------------------------------------------------------------------
+    @property
+    def output_gain(self) -> float:
+        """Factor from the held panorama to the output: 1, or with ``exposure="match"``
+        ``exp(-mean log g_k)`` of the gains applied so far (frame k's exposure times ``g_k``
+        is the first frame's exposure, so this brings the output to their geometric mean)."""
+        if self.exposure != "match" or not self.gains:
+            return 1.0
+        return float(np.exp(-np.mean(np.log(self.gains))))
+
     def image(self) -> np.ndarray:
         """The panorama so far, ``(H, W, 4)`` uint8 RGBA, alpha 255 where covered, else 0."""
         if self.blend == "last":
-            return _unpremultiply_fringe(self._rgba.copy())
-        return _resolve_mean(self._acc)
+            return _scale_rgb(_unpremultiply_fringe(self._rgba.copy()), self.output_gain)
+        return _resolve_mean(self._acc, self.output_gain)
 
     def preview(self, max_width: int = 960) -> np.ndarray:
         """Downscaled panorama ``(h, w, 4)`` uint8 RGBA (area averaging), ``w <= max_width``.
@@ -536,9 +546,9 @@ class Stitcher:
         h = max(1, round(self.height * w / self.width))
         if self.blend == "last":
             small = cv2.resize(self._rgba, (w, h), interpolation=cv2.INTER_AREA)
-            return _unpremultiply_fringe(small)
+            return _scale_rgb(_unpremultiply_fringe(small), self.output_gain)
         acc = cv2.resize(self._acc, (w, h), interpolation=cv2.INTER_AREA)
-        return _resolve_mean(acc)
+        return _resolve_mean(acc, self.output_gain)
 
 
 def _check_rotation(R: np.ndarray) -> np.ndarray:
@@ -569,11 +579,21 @@ def _unpremultiply_fringe(rgba: np.ndarray) -> np.ndarray:
     return rgba
 
 
-def _resolve_mean(acc: np.ndarray) -> np.ndarray:
+def _scale_rgb(rgba: np.ndarray, gain: float) -> np.ndarray:
+    """RGB times ``gain`` (rounded, clipped to 255) in place; alpha unchanged."""
+    if gain != 1.0:
+        lut = np.empty((1, 256, 4), np.uint8)
+        lut[0, :, :3] = np.clip(np.arange(256) * gain + 0.5, 0, 255)[:, None]
+        lut[0, :, 3] = np.arange(256)
+        cv2.LUT(rgba, lut, dst=rgba)
+    return rgba
+
+
+def _resolve_mean(acc: np.ndarray, gain: float = 1.0) -> np.ndarray:
     wsum = acc[..., 3]
     out = np.empty(acc.shape, dtype=np.uint8)
     covered = wsum > 0
-    inv = np.float32(255.0) / np.where(covered, wsum, np.float32(1.0))
+    inv = np.float32(255.0 * gain) / np.where(covered, wsum, np.float32(1.0))
     rgb = acc[..., :3] * inv[..., None] + np.float32(0.5)
     np.clip(rgb, 0, 255, out=rgb)
     out[..., :3] = rgb
