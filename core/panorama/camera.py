@@ -174,13 +174,16 @@ class AngularCamera(_CameraBase):
         return np.stack([ce * np.cos(az), ce * np.sin(az), np.sin(el)], axis=-1)
 
     def project(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Body-frame directions ``(..., 3)`` -> ``(u, v, in_front)`` (NaN where ``x <= 0``)."""
-        d = np.asarray(d, dtype=np.float64)
+        """Body-frame directions ``(..., 3)`` -> ``(u, v, in_front)`` (NaN where ``x <= 0``);
+        float32 input stays float32 (the stitcher's coarse maps), anything else is float64."""
+        d = _float_array(d)
         front = d[..., 0] > 1e-12
         az = np.arctan2(d[..., 1], d[..., 0])
         el = np.arctan2(d[..., 2], np.hypot(d[..., 0], d[..., 1]))
-        u = np.where(front, self.cx - az * self.px_per_rad_x, np.nan)
-        v = np.where(front, self.cy - el * self.px_per_rad_y, np.nan)
+        u = np.where(front, d.dtype.type(self.cx) - az * d.dtype.type(self.px_per_rad_x),
+                     d.dtype.type(np.nan))
+        v = np.where(front, d.dtype.type(self.cy) - el * d.dtype.type(self.px_per_rad_y),
+                     d.dtype.type(np.nan))
         return u, v, front
 
 
@@ -188,6 +191,12 @@ class AngularCamera(_CameraBase):
 CameraModel = PinholeCamera | AngularCamera
 #: alias used inside this package
 Camera = CameraModel
+
+
+def _float_array(d: np.ndarray) -> np.ndarray:
+    """``d`` as float32 if it is float32, else as float64."""
+    d = np.asarray(d)
+    return d if d.dtype == np.float32 else d.astype(np.float64, copy=False)
 
 
 def _tent(width: int, height: int) -> np.ndarray:

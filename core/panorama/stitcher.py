@@ -456,17 +456,19 @@ class Stitcher:
             inv = 1.0 / x
             np.multiply(P[:, 0], inv, out=u)
             np.multiply(P[:, 1], inv, out=v)
-        else:
-            cl, sl = self._cl[jr0 + o:jr1 + 1 + o, None], self._sl[jr0 + o:jr1 + 1 + o, None]
-            co, si = self._co[jc0 + o:jc1 + 1 + o], self._si[jc0 + o:jc1 + 1 + o]
-            x = cl * (Rt[0, 0] * co + Rt[0, 1] * si) + sl * Rt[0, 2]
-            y = cl * (Rt[1, 0] * co + Rt[1, 1] * si) + sl * Rt[1, 2]
-            z = cl * (Rt[2, 0] * co + Rt[2, 1] * si) + sl * Rt[2, 2]
-            bad = x < _COS_MAX_OFF_AXIS
+        else:  # any other camera model: its own projection of R^T d_w, in float32
+            cl = self._cl32[jr0 + o:jr1 + 1 + o, None]
+            sl = self._sl32[jr0 + o:jr1 + 1 + o, None]
+            co, si = self._co32[jc0 + o:jc1 + 1 + o], self._si32[jc0 + o:jc1 + 1 + o]
+            m = Rt.astype(np.float32)
+            d = np.empty((jr, jc, 3), dtype=np.float32)
+            for a in range(3):
+                d[..., a] = cl * (m[a, 0] * co + m[a, 1] * si) + sl * m[a, 2]
+            bad = d[..., 0] < _COS_MAX_OFF_AXIS
             any_bad = bool(bad.any())
-            uu, vv, _ = cam.project(np.stack([np.where(bad, 1.0, x), y, z], axis=-1))
-            u[...] = uu
-            v[...] = vv
+            if any_bad:
+                d[bad] = (1.0, 0.0, 0.0)
+            u[...], v[...], _ = cam.project(d)
         if any_bad:
             u[bad] = _SENTINEL
             v[bad] = _SENTINEL
