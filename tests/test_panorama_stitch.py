@@ -317,9 +317,9 @@ def test_exposure_matching_outputs_the_mean_exposure_not_the_first_frames(world)
 
 def test_vicon_rotations_on_the_embedded_rig_reach_40db(world):
     """The quality figure of issue 3: the embedded rig stitched with its (noisy, gappy) VICON
-    rotations is >= 40 dB against the world image on noise-free frames, for both blends; on
-    the rig's own noisy, exposure-varying frames the mean blend with exposure matching is the
-    best setting and far above the plain last blend."""
+    rotations is >= 40 dB against the world image on noise-free frames, for both blends, and
+    on the rig's own noisy, exposure-varying frames with the mean blend and exposure matching
+    (the best setting there, far above the plain last blend)."""
     from core.panorama.pipeline import rotations_from_matrices
     from core.synthetic import make_rig
 
@@ -340,4 +340,42 @@ def test_vicon_rotations_on_the_embedded_rig_reach_40db(world):
     assert got["clean", "mean", "none"] >= 40.0, got
     best = max((v, k) for k, v in got.items() if k[0] == "rig")[1]
     assert best == ("rig", "mean", "match"), got
+    assert got["rig", "mean", "match"] >= 40.0, got
     assert got["rig", "mean", "match"] > got["rig", "last", "none"] + 5.0, got
+
+
+def test_exposure_matched_mean_blend_trusts_unclipped_views(world):
+    """Half the frames are over-exposed (x1.4, clipped at 255), half under-exposed (/1.4; the
+    geometric mean is the world's exposure): with exposure matching the mean blend takes
+    bright spots from the frames that did not clip them, and a spot seen only clipped is still
+    covered."""
+    R = _sweep(60)
+    frames = render_camera_frames(world, R, noise_std=0.0, exposure_jitter=0.0)
+    over = frames.copy()
+    for k in range(60):
+        gain = 1.4 if k % 2 == 0 else 1 / 1.4
+        over[k] = np.clip(frames[k] * gain + 0.5, 0, 255).astype(np.uint8)
+    assert (over[0] == 255).mean() > 0.01  # the bright parts really clip
+
+    def stitched(fr, sat_weight, rots=R):
+        import core.panorama.stitcher as stitcher_module
+
+        saved = stitcher_module.SATURATED_WEIGHT
+        stitcher_module.SATURATED_WEIGHT = sat_weight
+        try:
+            s = Stitcher(Equirectangular(world.shape[1]), blend="mean", exposure="match")
+            for f, r in zip(fr, rots, strict=True):
+                s.add(f, r)
+            return s.image()
+        finally:
+            stitcher_module.SATURATED_WEIGHT = saved
+
+    img = stitched(over, 1e-3)
+    plain = stitched(over, 1.0)  # clipped pixels at full weight
+    bright = (world.max(axis=2) > 200) & (img[..., 3] == 255)
+    err = np.abs(img[..., :3][bright].astype(float) - world[bright]).mean()
+    err_plain = np.abs(plain[..., :3][bright].astype(float) - world[bright]).mean()
+    assert err < 0.5 * err_plain, (err, err_plain)
+    # coverage does not depend on clipping: only-clipped spots stay in the panorama
+    only_over = stitched(over[::2], 1e-3, R[::2])
+    np.testing.assert_array_equal(only_over[..., 3], stitched(frames[::2], 1e-3, R[::2])[..., 3])

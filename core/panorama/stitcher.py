@@ -57,6 +57,10 @@ _COS_MAX_OFF_AXIS = math.cos(math.radians(80.0))
 _SENTINEL = -1.0e6
 #: coarse grid samples kept beyond the panorama on each side
 _GRID_PAD = 3
+#: ``blend="mean"`` with exposure matching: relative weight of a sample that touches a clipped
+#: source pixel (a channel at 255). On the embedded rig's frames (5 % exposure jitter, 14 % of
+#: the world above 240) this lifts the PSNR from 38.5 to 45.2 dB (docs/panorama.md).
+SATURATED_WEIGHT = 1e-3
 
 
 @dataclass(frozen=True)
@@ -109,7 +113,11 @@ class Stitcher:
             panorama is held at the first frame's exposure and output (:meth:`image`,
             :meth:`preview`) at the frames' geometric-mean exposure, ``exp(-mean log g_k)``
             times the held values (:attr:`output_gain`), since a single frame's exposure may
-            be off by the full jitter. Costs one extra sampling per frame.
+            be off by the full jitter. With ``blend="mean"`` the gain is applied in float (a
+            brightened frame does not clip) and a sample touching a clipped source pixel (a
+            channel at 255, which only says "at least this bright") is weighted by
+            ``SATURATED_WEIGHT``: any unclipped view of the spot dominates, a spot only ever
+            seen clipped stays covered. Costs one or two extra samplings per frame.
 
     Thread safety: one writer at a time (the app's worker thread); ``image()`` / ``preview()``
     may be called between ``add`` calls from the same thread or under the caller's lock.
@@ -251,11 +259,15 @@ class Stitcher:
         if match:
             writes = list(writes)
             g = self._match_gain(writes)
-            _scale_rgb(self._src, g)
+            if self.blend == "last":  # uint8 panorama: the gain is applied (and clips) here
+                _scale_rgb(self._src, g)
         self.gains.append(g)
         if self.blend == "mean":
             # cv2 rather than numpy: same float32 products, half the time (and no GIL)
             cv2.multiply(self._src, self._weight4, dst=self._srcf, dtype=cv2.CV_32F)
+            if g != 1.0:  # in float: a brightened frame does not clip in the accumulators
+                cv2.multiply(self._srcf, (g, g, g, 1.0), dst=self._srcf)
+        clipped = self._clipped(frame) if self.blend == "mean" and match else None
         for bx, (mx, my) in writes:
             if self.blend == "last":
                 # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
@@ -269,11 +281,25 @@ class Stitcher:
                 warped = self._buffer("warp", (bx.r1 - bx.r0, bx.c1 - bx.c0, 4))
                 cv2.remap(self._srcf, mx, my, cv2.INTER_LINEAR, dst=warped,
                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                if clipped is not None:
+                    # samples touching a clipped pixel: the whole sample is down-weighted (a
+                    # per-pixel weight would bias samples straddling a clipping boundary)
+                    hit = cv2.remap(clipped, mx, my, cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                    warped[hit > 0] *= np.float32(SATURATED_WEIGHT)
                 view = self._acc[bx.r0:bx.r1, bx.c0:bx.c1]
                 cv2.add(view, warped, dst=view)
         self.frames_added += 1
         self._coverage = None
         return True
+
+    def _clipped(self, frame: np.ndarray) -> np.ndarray | None:
+        """(h, w) uint8, 255 where a channel of the original frame (before any exposure gain)
+        is 255, or None if nothing is clipped."""
+        unclipped = cv2.inRange(frame, (0, 0, 0), (254, 254, 254))  # 255 = no channel at 255
+        if cv2.countNonZero(unclipped) == unclipped.size:
+            return None
+        return cv2.bitwise_not(unclipped)
 
     def _writes(self, prepared: Prepared, materialise: bool
                 ) -> Iterator[tuple[Box, tuple[np.ndarray, np.ndarray]]]:
