@@ -55,7 +55,9 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    help="cylindrical vertical extent, degrees above/below the horizon")
     p.add_argument("--blend", choices=("last", "mean"), default="last")
     p.add_argument("--exposure", choices=("none", "match"), default="none",
-                   help="match each frame's exposure (gain) to the panorama over the overlap")
+                   help="match each frame's exposure (gain) to the panorama over the overlap; "
+                   "output at the frames' mean exposure (with --blend mean: clipped pixels "
+                   "yield to unclipped views; best quality, ~3x slower)")
     p.add_argument("--camera-model", choices=("pinhole", "angular"), default="pinhole")
     p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view, deg")
     p.add_argument("--vfov", type=float, default=45.0, help="vertical field of view, deg")
