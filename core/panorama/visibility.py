@@ -59,11 +59,6 @@ class OverwritePlan:
     last_full: np.ndarray
     merge_px: int = 2048
 
-    @property
-    def frames_hiding(self) -> int:
-        """Number of distinct frames that are the last full cover of some cell."""
-        return int(np.unique(self.last_full[self.last_full >= 0]).size)
-
     def regions(self, k: int, box: Box) -> list[Box]:
         """The parts of ``box`` (panorama pixels, within the panorama) that frame ``k`` of the
         batch must still write: cells no later frame covers completely. Consecutive cell rows
