@@ -8,6 +8,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 from core import quaternion as Q
 from core.data import Camera
@@ -165,3 +167,45 @@ def test_plan_keeps_what_an_earlier_stitch_left_and_needs_blend_last():
         Stitcher(projection, camera, blend="mean").prepare(R[0], plan, 0)
     with pytest.raises(ValueError, match=r"\(K, 3, 3\)"):
         plan_overwrites(projection, camera, R[0])
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    model=st.sampled_from(["pinhole", "angular"]),
+    hfov=st.floats(30.0, 100.0),
+    aspect=st.floats(0.5, 1.0),
+    cam_w=st.integers(40, 120),
+    pano_w=st.integers(160, 700),
+    cylindrical=st.booleans(),
+    cell=st.sampled_from([4, 8, 16, 24, 32, 40]),
+    seed=st.integers(0, 2**31 - 1),
+    smooth=st.booleans(),
+)
+# found by this test: 90 deg cells and an angular camera whose elevation limits bow inwards
+@example(model="angular", hfov=79.0, aspect=1.0, cam_w=40, pano_w=160, cylindrical=True,
+         cell=40, seed=40, smooth=True)
+def test_plan_is_bit_identical_for_random_cameras_and_motions(model, hfov, aspect, cam_w, pano_w,
+                                                              cylindrical, cell, seed, smooth):
+    from core.panorama import make_camera
+
+    cam_h = max(8, round(cam_w * aspect))
+    camera = make_camera(model, cam_w, cam_h, hfov, hfov * aspect)
+    projection = Cylindrical(pano_w) if cylindrical else Equirectangular(pano_w, pano_w // 2)
+    rng = np.random.default_rng(seed)
+    k = 40
+    if smooth:  # a random smooth motion: small random steps
+        steps = Q.from_rotvec(rng.normal(0.0, 0.15, (k, 3)))
+        q = [Q.from_rotvec(rng.normal(0.0, 1.0, 3))]
+        for s_ in steps[1:]:
+            q.append(Q.multiply(q[-1], s_))
+        R = Q.to_matrix(np.array(q))
+    else:
+        R = _random_rotations(k, seed % 1000)
+    frames = rng.integers(0, 256, size=(k, cam_h, cam_w, 3), dtype=np.uint8)
+    plan = plan_overwrites(projection, camera, R, cell=cell)
+    full, skip = Stitcher(projection, camera), Stitcher(projection, camera)
+    for n in range(k):
+        full.add(frames[n], R[n])
+        skip.add_prepared(frames[n], skip.prepare(R[n], plan, n))
+    np.testing.assert_array_equal(skip.image(), full.image())
+    assert skip.frames_outside == full.frames_outside

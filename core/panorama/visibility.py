@@ -13,13 +13,17 @@ full (tested), at a fraction of the sampling work (a panning camera repaints ~80
 frame's footprint with the next frames).
 
 Coverage of a cell is tested at its corners (pixel-edge positions): a frame covers the cell if
-all four corners project at least ``margin_px`` inside the image. The image's inside is a convex
-cone for the pinhole camera (and nearly so for the angular one); a cell's sides are meridians
-(great circles) and parallels, which bow from the chord between two corners by less than 0.1 px
-for cells up to 64 px at the default resolution, and the stitcher's upsampled maps are within
-~0.01 px of exact, so a 1 px margin is safe. Only a window of cells around each frame's optical
-axis is tested; a frame whose view is larger than the window (rare: high latitudes) marks fewer
-cells, which costs speed, never correctness.
+all four corners project at least a margin inside the image. The pinhole's inside is a convex
+cone, so it holds every great-circle arc between corners; a cell's sides are meridians (great
+circles) and parallels, which bow from the chord between their corners by at most
+``dlon^2 / 16`` radians (``dlon`` the cell's longitude width, worst at 45 deg latitude). The
+angular camera's elevation limits are small circles, which bow by at most ``d^2 / 16`` over a
+chord ``d`` (the cell diagonal). The margin is 1 px (bilinear taps, the stitcher's maps within
+~0.01 px of exact) plus these bows in frame pixels (at the camera's largest pixels per
+radian); cells are kept below 8 deg so the small-angle bounds hold (default 32 px at 1920 wide:
+6 deg, margin 1.3 px pinhole, 1.9 px angular). Only a window of cells around each frame's
+optical axis is tested; a frame whose view is larger than the window (rare: high latitudes)
+marks fewer cells, which costs speed, never correctness.
 
 Memory: the (H/cell, W/cell) int32 grid and per-chunk work arrays, independent of the number of
 frames. Cost: ~10-20 us per frame, vectorised over chunks of frames.
@@ -32,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, PinholeCamera
 from .projection import Projection
 from .stitcher import Box
 
@@ -40,6 +44,39 @@ from .stitcher import Box
 CELL_PX = 32
 #: frames evaluated together (bounds the work arrays: CHUNK x window cells)
 _CHUNK = 256
+#: largest cell, degrees of longitude (keeps the bow bounds' small-angle approximations valid)
+_MAX_CELL_DEG = 8.0
+
+
+def _cell_diagonal(projection: Projection, cell: int) -> float:
+    """Largest angular diagonal (radians) of a cell: its longitude width and the largest
+    latitude height of ``cell`` rows anywhere in the projection."""
+    lat = projection.row_to_lat(np.arange(0, projection.height + 1, dtype=np.float64))
+    step = cell * 2.0 * math.pi / projection.width
+    rows = np.abs(lat[cell:] - lat[:-cell]) if lat.size > cell else np.abs(lat[-1:] - lat[:1])
+    return math.hypot(step, float(rows.max()))
+
+
+def _bow_px(camera: Camera, dlon: float, diagonal: float) -> float:
+    """Upper bound (frame pixels) on how far a cell's interior can lie outside the image when
+    its corners are inside: parallels bow by ``dlon^2 / 16``; the angular camera's elevation
+    limits (small circles) by ``diagonal^2 / 16``; times the camera's largest pixels/radian."""
+    bow = dlon * dlon / 16.0
+    if not isinstance(camera, PinholeCamera):
+        bow += diagonal * diagonal / 16.0
+    return bow * _max_px_per_rad(camera)
+
+
+def _max_px_per_rad(camera: Camera) -> float:
+    """Largest pixels per radian between neighbouring pixels (image corners, edges, centre)."""
+    w, h = camera.width, camera.height
+    u = np.array([0.0, w - 2.0, 0.0, w - 2.0, (w - 1) / 2.0, 0.0, w - 2.0])
+    v = np.array([0.0, 0.0, h - 2.0, h - 2.0, (h - 1) / 2.0, (h - 1) / 2.0, (h - 1) / 2.0])
+    r0 = camera.ray(u, v)
+    du = np.einsum("ij,ij->i", r0, camera.ray(u + 1.0, v))
+    dv = np.einsum("ij,ij->i", r0, camera.ray(u, v + 1.0))
+    angle = np.arccos(np.clip(np.concatenate([du, dv]), -1.0, 1.0))
+    return float(1.0 / max(float(angle.min()), 1e-9))
 
 
 @dataclass(frozen=True)
@@ -98,8 +135,9 @@ def plan_overwrites(projection: Projection, camera: Camera, R: np.ndarray,
         projection: the panorama projection (pixel <-> world direction).
         camera: the camera model (body frame: looks along +x).
         R: (K, 3, 3) body -> world rotation of each frame, in the order they will be added.
-        cell: cell size, panorama pixels.
-        margin_px: how far inside the image (frame pixels) a cell's corners must project.
+        cell: cell size, panorama pixels (reduced to at most 8 deg of longitude).
+        margin_px: how far inside the image (frame pixels) a cell's corners must project, on
+            top of the bow allowance described in the module docstring.
     """
     R = np.asarray(R, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3):
@@ -109,6 +147,9 @@ def plan_overwrites(projection: Projection, camera: Camera, R: np.ndarray,
         raise ValueError(f"cell must be >= 1 pixel, got {cell}")
     P = projection
     H, W = P.height, P.width
+    cell = max(1, min(cell, int(W * _MAX_CELL_DEG / 360.0)))
+    margin_px = margin_px + _bow_px(camera, cell * 2.0 * math.pi / W,
+                                    _cell_diagonal(P, cell))
     nr, nc = -(-H // cell), -(-W // cell)
     last_full = np.full(nr * nc, -1, dtype=np.int32)
     K = R.shape[0]
