@@ -21,7 +21,7 @@ angular camera's elevation limits are small circles, which bow by at most ``d^2 
 chord ``d`` (the cell diagonal). The margin is 1 px (bilinear taps, the stitcher's maps within
 ~0.01 px of exact) plus these bows in frame pixels (at the camera's largest pixels per
 radian); cells are kept below 8 deg so the small-angle bounds hold (default 32 px at 1920 wide:
-6 deg, margin 1.3 px pinhole, 1.9 px angular). Only a window of cells around each frame's
+6 deg, margin 1.3 px pinhole, 1.7 px angular). Only a window of cells around each frame's
 optical axis is tested; a frame whose view is larger than the window (rare: high latitudes)
 marks fewer cells, which costs speed, never correctness.
 
