@@ -82,7 +82,12 @@ class StitchWorker:
         width: int = 1920,
         projection: str = "spherical",
     ) -> None:
+        from core.panorama.pipeline import FrameReader
+
         self.camera = camera
+        # block-transposed sequential reads of the course's (H, W, 3, K) layout: ~120 us per
+        # frame instead of ~700 us for a strided gather (one 15 MB block kept)
+        self._frames = FrameReader(camera.frames)
         self.width = int(width)
         self._on_update = on_update
         self._lock = threading.RLock()  # guards the stitcher and the fields below
@@ -210,7 +215,7 @@ class StitchWorker:
         rots = self._rotations
         for k in range(self._done, end):
             if rots is not None and np.isfinite(rots[k]).all():
-                self._stitcher.add(np.asarray(self.camera.frames[k]), rots[k])
+                self._stitcher.add(self._frames[k], rots[k])
                 self._used += 1
         self._done = end
         self._version += 1

@@ -374,3 +374,31 @@ def test_a_finished_run_restitches_the_panorama_with_the_new_estimate(state):
     assert state.stitcher.wait_idle(60)
     after = state.stitcher.image()
     assert before.shape == after.shape and not np.array_equal(before, after)
+
+
+def test_stitch_worker_panorama_equals_adding_the_frames_in_order(rig):
+    """The worker reads the course's (H, W, 3, K) layout block by block; its panorama is the
+    one the same stitcher gives when fed each frame (as a plain contiguous copy) in order,
+    also after stopping part-way."""
+    from app.stitch_worker import StitchWorker, make_projection, make_stitcher
+
+    cam = rig.camera
+    assert not cam.frames[0].flags.c_contiguous  # the course layout seen through a view
+    ts, quat = rig.truth.ts, rig.truth.quat
+    worker = StitchWorker(cam, width=PANO_W)
+    try:
+        worker.set_orientation(ts, quat)
+        worker.set_target_count(len(cam) // 3)
+        assert worker.wait_idle(60)
+        worker.set_target_count(len(cam))
+        assert worker.wait_idle(60)
+        got = worker.image()
+    finally:
+        worker.close()
+    ref = make_stitcher(make_projection("spherical", PANO_W), cam)
+    q = Q.slerp(np.asarray(ts, float), np.asarray(quat, float), cam.ts)
+    for k in range(len(cam)):
+        if np.isfinite(q[k]).all():
+            ref.add(np.ascontiguousarray(cam.frames[k]), Q.to_matrix(q[k]))
+    assert ref.frames_added > 0.9 * len(cam)
+    np.testing.assert_array_equal(got, ref.image())
