@@ -489,22 +489,19 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
     p = os.fspath(path)
     limit = max_file_bytes() if max_bytes is None else max_bytes
     fd, size = _open_regular(p, limit)
-    with os.fdopen(fd, "rb") as fh:
-        try:
-            # Read the (size-checked) file first: length fields inside a hostile stream can
-            # then never make the unpickler read more than the file holds.
-            data = fh.read(size)
-            grew = fh.read(1)
-        except OSError as err:
-            raise DataError(p, f"cannot read: {err.strerror or err}") from None
-    if grew:
-        raise DataError(p, "file changed while it was being read")
-    with io.BytesIO(data) as stream:
-        del data
+    with os.fdopen(fd, "rb", buffering=_READ_BUFFER) as fh:
+        # Streamed from the file (the file is never held in memory whole: a 400 MB camera
+        # pickle costs its array data, not that plus a copy of the file), through a reader
+        # that never reads past the size checked at open.
+        stream = _BoundedReader(fh, size)
         try:
             unpickler = RestrictedUnpickler(stream, encoding="latin1", errors="strict")
             obj = unpickler.load()
+            if os.fstat(fh.fileno()).st_size != size:
+                raise DataError(p, "file changed while it was being read")
             return _finish(obj, {}, 0)
+        except DataError:
+            raise
         except _Refused as err:
             raise DataError(p, str(err)) from None
         except EOFError:
@@ -514,9 +511,50 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
                             ) from None
         except RecursionError:
             raise DataError(p, "pickle nested too deeply") from None
+        except OSError as err:
+            raise DataError(p, f"cannot read: {err.strerror or err}") from None
         except Exception as err:  # noqa: BLE001 - every malformed stream becomes one DataError
             problem = f"not a valid pickle ({type(err).__name__}: {_short(err)})"
             raise DataError(p, problem) from None
+
+
+#: read buffer of the pickle stream (the unpickler prefetches 128 KiB at a time through peek)
+_READ_BUFFER = 1 << 20
+
+
+class _BoundedReader:
+    """The unpickler's input: the open file, never read past the size checked when it was
+    opened, so no length field inside a hostile stream makes a read ask for more than the
+    file holds (a short read is then a truncated pickle)."""
+
+    def __init__(self, fh: io.BufferedReader, size: int) -> None:
+        self._fh = fh
+        self._left = size
+
+    def read(self, n: int | None = -1) -> bytes:
+        if n is None or n < 0 or n > self._left:
+            n = self._left
+        data = self._fh.read(n)
+        self._left -= len(data)
+        return data
+
+    def readinto(self, buf: Any) -> int:
+        view = memoryview(buf).cast("B")
+        if len(view) > self._left:
+            view = view[: self._left]
+        n = self._fh.readinto(view) or 0
+        self._left -= n
+        return n
+
+    def readline(self, limit: int | None = -1) -> bytes:
+        if limit is None or limit < 0 or limit > self._left:
+            limit = self._left
+        data = self._fh.readline(limit)
+        self._left -= len(data)
+        return data
+
+    def peek(self, n: int = 0) -> bytes:
+        return self._fh.peek(n)[: self._left]
 
 
 def _short(err: BaseException, limit: int = 160) -> str:
