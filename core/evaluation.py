@@ -117,12 +117,13 @@ def match_vicon(
         finite &= (ortho <= 1e-3) & (np.linalg.det(rr) > 0)
     inside = finite & (vts >= ts[0]) & (vts <= ts[-1])
     if not np.any(inside):
+        fin = vts[np.isfinite(vts)]
+        span = (f"[{fin.min():.3f}, {fin.max():.3f}] s after the clock offset" if fin.size
+                else "no finite time")
         raise DataError(
             vicon.source,
             f"no valid VICON frame inside the estimate's time range "
-            f"[{ts[0]:.3f}, {ts[-1]:.3f}] s (VICON covers "
-            f"[{np.nanmin(vts) if vts.size else math.nan:.3f}, "
-            f"{np.nanmax(vts) if vts.size else math.nan:.3f}] s after the clock offset)",
+            f"[{ts[0]:.3f}, {ts[-1]:.3f}] s (VICON covers {span})",
         )
     tq = vts[inside]
     est = Q.slerp(ts, quat, tq)
