@@ -531,27 +531,24 @@ class _BoundedReader:
         self._fh = fh
         self._left = size
 
-    def read(self, n: int | None = -1) -> bytes:
-        if n is None or n < 0 or n > self._left:
-            n = self._left
-        data = self._fh.read(n)
+    def _cap(self, n: int | None) -> int:
+        return self._left if n is None or n < 0 or n > self._left else n
+
+    def _took(self, data: bytes) -> bytes:
         self._left -= len(data)
         return data
+
+    def read(self, n: int | None = -1) -> bytes:
+        return self._took(self._fh.read(self._cap(n)))
+
+    def readline(self, limit: int | None = -1) -> bytes:
+        return self._took(self._fh.readline(self._cap(limit)))
 
     def readinto(self, buf: Any) -> int:
         view = memoryview(buf).cast("B")
-        if len(view) > self._left:
-            view = view[: self._left]
-        n = self._fh.readinto(view) or 0
+        n = self._fh.readinto(view[: self._cap(len(view))]) or 0
         self._left -= n
         return n
-
-    def readline(self, limit: int | None = -1) -> bytes:
-        if limit is None or limit < 0 or limit > self._left:
-            limit = self._left
-        data = self._fh.readline(limit)
-        self._left -= len(data)
-        return data
 
     def peek(self, n: int = 0) -> bytes:
         return self._fh.peek(n)[: self._left]

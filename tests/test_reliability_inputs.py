@@ -347,6 +347,11 @@ def test_fuzz_evaluate_vicon(fault: str, data: st.DataObject) -> None:
     vts = draw(timestamps(m, None if fault == "vicon_ts" else "none"))
     if fault == "other_clock":  # VICON from another session: no overlap at all
         vts = vts + draw(st.sampled_from([1e4, -1e4, 1.3e9]))
+        fin_e = ts[np.isfinite(ts)] if ts.ndim == 1 else np.array([])
+        fin_v = vts[np.isfinite(vts)]
+        if fin_e.size and fin_v.size and fin_v.max() >= fin_e.min() and \
+                fin_v.min() <= fin_e.max():  # the shift landed on the estimate's own clock
+            vts = vts - fin_v.min() + fin_e.max() + 1e4
     elif ts.ndim == 1 and ts.size and np.all(np.isfinite(ts)) and m and np.isfinite(vts[0]):
         # on the estimate's clock; "partial": starting before or ending after the estimate
         shift = draw(st.sampled_from([-0.5, 0.3, 2.0])) if fault == "partial" else 0.0
