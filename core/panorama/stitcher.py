@@ -267,7 +267,8 @@ class Stitcher:
             cv2.multiply(self._src, self._weight4, dst=self._srcf, dtype=cv2.CV_32F)
             if g != 1.0:  # in float: a brightened frame does not clip in the accumulators
                 cv2.multiply(self._srcf, (g, g, g, 1.0), dst=self._srcf)
-        clipped = self._clipped(frame) if self.blend == "mean" and match else None
+        clipped = self._clipped(frame) \
+            if self.blend == "mean" and self.exposure == "match" else None
         for bx, (mx, my) in writes:
             if self.blend == "last":
                 # BORDER_TRANSPARENT: pixels the frame does not see stay untouched; in the 1 px
