@@ -90,7 +90,7 @@ def overlap_error(camera_data: CameraData, orientations: FrameOrientations,
     fractions = []
     ts = np.asarray(camera_data.ts, dtype=np.float64)
     size = (small_cam.width, small_cam.height)
-    for k, frame in iter_frames(frames, np.flatnonzero(orientations.used)):
+    for k, frame in iter_frames(frames, np.flatnonzero(orientations.used), read_ahead=True):
         while pending and pending[0][0] < ts[k] - revisit_s:
             _paste(old_pano, pending.popleft()[1])
         small = frame if scale == 1.0 else cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
