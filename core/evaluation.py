@@ -105,6 +105,11 @@ def match_vicon(
     if ts.ndim != 1 or quat.shape != (ts.shape[0], 4) or ts.shape[0] == 0:
         raise DataError("estimate", f"expected ts (N,) and quat (N, 4), got {ts.shape} and "
                         f"{quat.shape}")
+    # unit quaternions without overflow (|q| ~ 1e300 squares to inf); zero, inf or NaN rows
+    # become NaN and are skipped below like non-finite VICON frames
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        quat = quat / np.max(np.abs(quat), axis=1, keepdims=True)
+        quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     rots = np.asarray(vicon.rots, dtype=np.float64)
     vts = np.asarray(vicon.ts, dtype=np.float64) - float(clock_offset)
     if rots.ndim != 3 or rots.shape[1:] != (3, 3) or rots.shape[0] != vts.shape[0]:

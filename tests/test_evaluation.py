@@ -67,6 +67,25 @@ def test_exact_estimate_at_other_times_has_tiny_error(times):
     assert t_imu[0] <= m.t_start <= m.t_end <= t_imu[-1]
 
 
+def test_unnormalised_estimate_quaternions_score_like_unit_ones(times):
+    """Scale does not matter (even 1e299, whose square overflows); zero and non-finite rows
+    are skipped like missing VICON frames."""
+    t_imu, t_vic = times
+    q = Q.multiply(truth_quat(t_imu - 1000.0), qx(math.radians(2.0)))
+    vic = make_vicon(t_vic, truth_quat(t_vic - 1000.0))
+    unit = evaluate_vicon(t_imu, q, vic)
+    scaled = q * np.where(np.arange(len(q)) % 2 == 0, 1e299, 3.0)[:, None]
+    big = evaluate_vicon(t_imu, scaled, vic)
+    for a in ("roll", "pitch", "yaw"):
+        assert big.mae_deg[a] == pytest.approx(unit.mae_deg[a], abs=1e-9)
+    holes = scaled.copy()
+    holes[100:110] = 0.0
+    holes[200] = np.inf
+    m = evaluate_vicon(t_imu, holes, vic)
+    assert m.n_skipped > 0 and math.isfinite(m.mae_deg["roll"])
+    assert m.mae_deg["roll"] == pytest.approx(2.0, abs=0.05)
+
+
 def test_constant_roll_offset_gives_roll_mae(times):
     t_imu, t_vic = times
     q = Q.multiply(truth_quat(t_imu - 1000.0), qx(math.radians(2.0)))  # body-frame roll
