@@ -91,7 +91,8 @@ def imu_objects(draw: st.DrawFn) -> Any:
         arr = draw(st.one_of(arrays((7, n)), arrays()))
         if arr.shape == (7, n) and arr.dtype.kind == "f" and draw(st.booleans()):
             arr = arr.copy()
-            arr[0] = np.ravel(draw(timestamps(n)))[:n]
+            with np.errstate(over="ignore"):  # 1e308 into a float32 row: inf, on purpose
+                arr[0] = np.ravel(draw(timestamps(n)))[:n]
         return arr
     if kind == "dict":
         obj = {"vals": draw(st.one_of(arrays((6, n)), arrays())), "ts": draw(timestamps(n))}
