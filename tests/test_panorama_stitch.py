@@ -40,10 +40,6 @@ def _sweep(k: int = 120) -> np.ndarray:
     return Q.to_matrix(Q.from_euler_zyx(rpy))
 
 
-def _psnr(rgba: np.ndarray, ref: np.ndarray) -> float:
-    return masked_psnr(rgba, ref)
-
-
 @pytest.fixture(scope="module")
 def clean_frames(world):
     R = _sweep()
@@ -58,7 +54,7 @@ def test_true_rotations_reproduce_the_world(world, clean_frames, blend):
         s.add(f, r)
     img = s.image()
     assert 0.3 < s.coverage < 0.6
-    good = _psnr(img, world)
+    good = masked_psnr(img, world)
     assert good >= 38.0
     # a rotation error of 3 degrees (yaw, as gyro drift gives) is clearly worse
     s.reset()
@@ -66,7 +62,7 @@ def test_true_rotations_reproduce_the_world(world, clean_frames, blend):
     err = Q.to_matrix(Q.from_rotvec(np.array([0.0, 0.0, math.radians(3.0)])))
     for f, r in zip(frames, R, strict=True):
         s.add(f, r @ err)
-    assert _psnr(s.image(), world) < good - 10.0
+    assert masked_psnr(s.image(), world) < good - 10.0
 
 
 def test_noisy_frames_still_above_30db(world):
@@ -75,7 +71,7 @@ def test_noisy_frames_still_above_30db(world):
     s = Stitcher(Equirectangular(world.shape[1]), blend="mean")
     for f, r in zip(frames, R, strict=True):
         s.add(f, r)
-    assert _psnr(s.image(), world) >= 30.0
+    assert masked_psnr(s.image(), world) >= 30.0
 
 
 def test_angular_camera_round_trip(world):
@@ -85,12 +81,12 @@ def test_angular_camera_round_trip(world):
     s = Stitcher(Equirectangular(world.shape[1]), cam)
     for f, r in zip(frames, R, strict=True):
         s.add(f, r)
-    assert _psnr(s.image(), world) >= 38.0
+    assert masked_psnr(s.image(), world) >= 38.0
     # frames of one model stitched with the other model are misplaced
     s2 = Stitcher(Equirectangular(world.shape[1]), PinholeCamera())
     for f, r in zip(frames, R, strict=True):
         s2.add(f, r)
-    assert _psnr(s2.image(), world) < _psnr(s.image(), world) - 5.0
+    assert masked_psnr(s2.image(), world) < masked_psnr(s.image(), world) - 5.0
 
 
 def test_cylindrical_matches_spherical_content(world, clean_frames):

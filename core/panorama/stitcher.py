@@ -152,12 +152,10 @@ class Stitcher:
         S, o = self.map_step, _GRID_PAD
         lat = P.row_to_lat(S * (np.arange(-o, P.height // S + o + 1)) + S / 2.0)
         lon = P.col_to_lon(S * (np.arange(-o, P.width // S + o + 1)) + S / 2.0)
-        self._cl, self._sl = np.cos(lat), np.sin(lat)
-        self._co, self._si = np.cos(lon), np.sin(lon)
-        # float32 copies for the pinhole maps (frame coordinates of a few hundred px: float32
-        # rounding is ~1e-4 px, far below the upsampling error; half the memory traffic)
-        self._cl32, self._sl32 = self._cl.astype(np.float32), self._sl.astype(np.float32)
-        self._co32, self._si32 = self._co.astype(np.float32), self._si.astype(np.float32)
+        # float32 grid tables (frame coordinates of a few hundred px: float32 rounding is
+        # ~1e-4 px, far below the upsampling error; half the memory traffic)
+        self._cl, self._sl = np.cos(lat).astype(np.float32), np.sin(lat).astype(np.float32)
+        self._co, self._si = np.cos(lon).astype(np.float32), np.sin(lon).astype(np.float32)
         self._src = np.empty((h, w, 4), dtype=np.uint8)
         self._src[..., 3] = 255
         if blend == "mean":
@@ -465,16 +463,16 @@ class Stitcher:
         cam = self.camera
         u = np.empty((jr, jc), dtype=np.float32)
         v = np.empty((jr, jc), dtype=np.float32)
+        cl, sl = self._cl[jr0 + o:jr1 + 1 + o], self._sl[jr0 + o:jr1 + 1 + o]
+        co, si = self._co[jc0 + o:jc1 + 1 + o], self._si[jc0 + o:jc1 + 1 + o]
         if isinstance(cam, PinholeCamera):
             # rows of M: numerators u x, v x and x of the pinhole projection of R^T d_w;
             # each is cos(lat) (m0 cos lon + m1 sin lon) + sin(lat) m2 (separable grid)
             M = np.array([[cam.cx, -cam.fx, 0.0], [cam.cy, 0.0, -cam.fy], [1.0, 0.0, 0.0]]) @ Rt
             M = M.astype(np.float32)
-            co = self._co32[jc0 + o:jc1 + 1 + o]
-            si = self._si32[jc0 + o:jc1 + 1 + o]
             B = M[:, 0:1] * co + M[:, 1:2] * si  # (3, jc)
-            P = np.multiply.outer(self._cl32[jr0 + o:jr1 + 1 + o], B)  # (jr, 3, jc)
-            P += np.multiply.outer(self._sl32[jr0 + o:jr1 + 1 + o], M[:, 2])[:, :, None]
+            P = np.multiply.outer(cl, B)  # (jr, 3, jc)
+            P += np.multiply.outer(sl, M[:, 2])[:, :, None]
             x = P[:, 2]
             bad = x < _COS_MAX_OFF_AXIS
             any_bad = bool(bad.any())
@@ -484,13 +482,10 @@ class Stitcher:
             np.multiply(P[:, 0], inv, out=u)
             np.multiply(P[:, 1], inv, out=v)
         else:  # any other camera model: its own projection of R^T d_w, in float32
-            cl = self._cl32[jr0 + o:jr1 + 1 + o, None]
-            sl = self._sl32[jr0 + o:jr1 + 1 + o, None]
-            co, si = self._co32[jc0 + o:jc1 + 1 + o], self._si32[jc0 + o:jc1 + 1 + o]
             m = Rt.astype(np.float32)
             d = np.empty((jr, jc, 3), dtype=np.float32)
             for a in range(3):
-                d[..., a] = cl * (m[a, 0] * co + m[a, 1] * si) + sl * m[a, 2]
+                d[..., a] = cl[:, None] * (m[a, 0] * co + m[a, 1] * si) + sl[:, None] * m[a, 2]
             bad = d[..., 0] < _COS_MAX_OFF_AXIS
             any_bad = bool(bad.any())
             if any_bad:
