@@ -19,8 +19,10 @@ pair accuracy on the synthetic webcam frames; AKAZE is not in this OpenCV build)
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -34,11 +36,13 @@ class FeatureParams:
     """Feature detection settings.
 
     Attributes:
-        max_features: ORB keypoints per frame at most. Default 500.
-        fast_threshold: ORB's FAST corner threshold, grey levels; low so that low-texture
-            frames still give corners. Default 8.
+        max_features: ORB keypoints per frame at most. Default 300.
+        fast_threshold: ORB's FAST corner threshold, grey levels; lower than OpenCV's 20 so
+            that low-texture frames still give corners. Default 12.
         edge_threshold: ORB border (and patch size), pixels. Default 19 (the default 31 drops
             a fifth of a 320x240 frame).
+        levels: ORB pyramid levels (scale factor 1.2). Default 3: a rotating camera sees no
+            scale change, and fewer levels are faster and localise better.
         downscale: detect on the frame resized by this factor (<= 1; keypoints are mapped
             back to full-resolution pixels). Default 1.0 (measured: 0.5 loses accuracy on
             320x240 frames; use it for large frames).
@@ -50,9 +54,10 @@ class FeatureParams:
             this is skipped without detection (constant / black frames). Default 2.0.
     """
 
-    max_features: int = 500
-    fast_threshold: int = 8
+    max_features: int = 300
+    fast_threshold: int = 12
     edge_threshold: int = 19
+    levels: int = 3
     downscale: float = 1.0
     clip_level: int = 250
     dark_level: int = 8
@@ -143,7 +148,8 @@ def frame_features(frame: np.ndarray, params: FeatureParams,
     good = mask > 0
     if np.count_nonzero(good) < 0.05 * good.size:
         return _EMPTY, "clipped or dark"
-    if float(grey[good].std()) < params.min_contrast:
+    _, std = cv2.meanStdDev(grey, mask=mask)
+    if float(std[0, 0]) < params.min_contrast:
         return _EMPTY, "constant"
     s = float(params.downscale)
     if s < 1.0:
@@ -168,12 +174,13 @@ def _make_orb(params: FeatureParams) -> cv2.ORB:
     return cv2.ORB_create(nfeatures=int(params.max_features),
                           edgeThreshold=int(params.edge_threshold),
                           patchSize=int(params.edge_threshold),
-                          fastThreshold=int(params.fast_threshold))
+                          fastThreshold=int(params.fast_threshold),
+                          nlevels=int(params.levels))
 
 
 def detect_features(frames: np.ndarray, ts: np.ndarray, params: FeatureParams | None = None,
                     progress: Callable[[float], None] | None = None,
-                    use_cache: bool = True) -> FeatureSet:
+                    use_cache: bool = True, workers: int = 2) -> FeatureSet:
     """ORB features of every frame of a ``(K, H, W, 3)`` uint8 stack (any layout
     :func:`core.panorama.pipeline.iter_frames` reads), cached in memory per camera.
 
@@ -181,8 +188,9 @@ def detect_features(frames: np.ndarray, ts: np.ndarray, params: FeatureParams | 
         frames: the frames.
         ts: (K,) frame time stamps, seconds (part of the cache key).
         params: :class:`FeatureParams`.
-        progress: called with the fraction done (0..1) every 32 frames.
+        progress: called with the fraction done (0..1) every 64 frames.
         use_cache: look up / store the result in the in-memory cache.
+        workers: detection threads. Default 2.
     """
     import time
 
@@ -194,15 +202,33 @@ def detect_features(frames: np.ndarray, ts: np.ndarray, params: FeatureParams | 
         return FeatureSet(fs.frames, fs.usable, fs.reasons, 0.0)
     t0 = time.perf_counter()
     K = frames.shape[0]
-    orb = _make_orb(p)
     out: list[FrameFeatures] = []
     reasons: list[str] = []
-    for k, frame in iter_frames(frames, read_ahead=True):
-        f, why = frame_features(frame, p, orb)
-        out.append(f)
-        reasons.append(why)
-        if progress is not None and k % 32 == 31:
-            progress((k + 1) / K)
+    # two worker threads (OpenCV releases the GIL); one ORB object per thread
+    local = threading.local()
+
+    def work(frame: np.ndarray) -> tuple[FrameFeatures, str]:
+        orb = getattr(local, "orb", None)
+        if orb is None:
+            orb = local.orb = _make_orb(p)
+        return frame_features(frame, p, orb)
+
+    with ThreadPoolExecutor(max(1, int(workers))) as pool:
+        pending: list = []
+        for k, frame in iter_frames(frames):
+            pending.append(pool.submit(work, frame.copy()))
+            if len(pending) >= 64:
+                for fut in pending:
+                    f, why = fut.result()
+                    out.append(f)
+                    reasons.append(why)
+                pending = []
+                if progress is not None:
+                    progress((k + 1) / K)
+        for fut in pending:
+            f, why = fut.result()
+            out.append(f)
+            reasons.append(why)
     usable = np.array([r == "" for r in reasons], dtype=bool)
     fs = FeatureSet(tuple(out), usable, tuple(reasons), time.perf_counter() - t0)
     if use_cache:
