@@ -35,6 +35,10 @@ one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
   it traded tilt for bias and made roll/pitch worse.)
 * gauge: the heading (rotation about world z) is unobservable without a magnetometer; a
   prior on the yaw component of ``delta_0`` keeps the initial heading of the initialisation.
+* optional absolute-orientation priors (:class:`OrientationPriors`, e.g. camera rotations)
+  ``r_i = Log(target_i^-1 q_i)`` (body frame), whitened by ``sigma_rad``, Huber loss; they fix
+  the heading, so the gauge prior above is dropped when they are given. They are unary (one
+  sample each), so they add to diagonal blocks only.
 
 Every residual links at most two neighbouring samples, so the Gauss-Newton normal equations
 are block tridiagonal: they are stored in LAPACK lower banded form (``9 T`` rows, bandwidth
@@ -152,6 +156,57 @@ class SmootherParams:
             raise DataError("smoother parameters", "max_iterations must be >= 0")
 
 
+@dataclass(frozen=True)
+class OrientationPriors:
+    """Unary absolute-orientation factors on IMU samples (e.g. from the camera).
+
+    Each prior adds the residual ``r_i = Log(target_i^-1 q_index_i)`` (rad, body frame: the
+    right perturbation of the sample's orientation) whitened by ``sigma_rad`` and under a Huber
+    loss with threshold ``huber_k`` on the whitened norm. When priors are given, the smoother
+    drops its heading-gauge prior on sample 0 (the priors fix the heading). A prior touches
+    one sample only, so the normal equations stay block tridiagonal.
+
+    Attributes:
+        index: (M,) int, IMU sample indices, ``0 <= index < T``; need not be unique.
+        quat: (M, 4) target orientations, wxyz body -> world.
+        sigma_rad: (M,) or (M, 3) standard deviation of the body-frame tangent error, rad.
+        huber_k: Huber threshold on the whitened residual norm. Default 3.
+    """
+
+    index: np.ndarray
+    quat: np.ndarray
+    sigma_rad: np.ndarray
+    huber_k: float = 3.0
+
+    def checked(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Validate against ``T`` samples; returns ``(index (M,), unit quat (M, 4),
+        information (M, 3) = 1 / sigma^2)``. Raises :class:`DataError` on bad input."""
+        src = "orientation priors"
+        idx = np.asarray(self.index)
+        if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+            raise DataError(src, f"index must be a (M,) int array, got {idx.shape} {idx.dtype}")
+        m = idx.shape[0]
+        if m and (idx.min() < 0 or idx.max() >= T):
+            raise DataError(src, f"index must lie in [0, {T}), got {int(idx.min())}.."
+                            f"{int(idx.max())}")
+        q = np.asarray(self.quat, dtype=np.float64)
+        if q.shape != (m, 4) or not np.isfinite(q).all():
+            raise DataError(src, f"quat must be ({m}, 4) finite numbers, got {q.shape}")
+        nq = np.linalg.norm(q, axis=1)
+        if np.any(nq < 1e-12):
+            raise DataError(src, "quat has a zero row")
+        sig = np.asarray(self.sigma_rad, dtype=np.float64)
+        if sig.shape == (m,):
+            sig = np.repeat(sig[:, None], 3, axis=1)
+        if sig.shape != (m, 3) or not (np.isfinite(sig).all() and np.all(sig > 0)):
+            raise DataError(src, f"sigma_rad must be ({m},) or ({m}, 3) positive numbers, "
+                            f"got {np.shape(self.sigma_rad)}")
+        k = float(self.huber_k)
+        if not (np.isfinite(k) and k > 0):
+            raise DataError(src, f"huber_k must be > 0, got {self.huber_k}")
+        return idx.astype(np.int64), q / nq[:, None], 1.0 / sig**2
+
+
 @dataclass
 class SmootherState:
     """The current estimate (all arrays have one row per IMU sample).
@@ -242,9 +297,15 @@ class _Problem:
     w_vprior: np.ndarray  # (T,) information of the velocity prior, (m/s)^-2
     w_bg_walk: np.ndarray  # (T-1,)
     yaw_axis0: np.ndarray  # (3,) world z in the body frame of the initial sample
+    use_gauge: bool = True  # heading-gauge prior on sample 0 (dropped when priors are given)
+    prior_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,)
+    prior_quat_inv: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # (M, 4)
+    prior_info: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) 1/rad^2
+    prior_k: float = 3.0
 
 
-def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _Problem:
+def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
+                   priors: OrientationPriors | None = None) -> _Problem:
     ts = np.asarray(samples.ts, dtype=np.float64)
     tau = np.diff(ts)
     T = ts.shape[0]
@@ -267,6 +328,12 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _P
     tau_node[:-1] = tau
     tau_node[-1] = tau[-1]
     w_vprior = tau_node / (p.velocity_time * p.velocity_std**2)
+    extra: dict[str, object] = {}
+    if priors is not None:
+        idx, q_target, info = priors.checked(T)
+        extra = {"use_gauge": False, "prior_index": idx,
+                 "prior_quat_inv": quat.conjugate(q_target), "prior_info": info,
+                 "prior_k": float(priors.huber_k)}
     return _Problem(
         tau=tau,
         gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
@@ -277,6 +344,7 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _P
         w_vprior=w_vprior,
         w_bg_walk=1.0 / (p.gyro_bias_walk**2 * tau_r),
         yaw_axis0=quat.rotate(quat.conjugate(q0), _E3),
+        **extra,  # type: ignore[arg-type]
     )
 
 
@@ -293,6 +361,7 @@ def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
         "phi": phi,
         "vel": r_v,
         "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
+        "prior": quat.to_rotvec(quat.multiply(pb.prior_quat_inv, q[pb.prior_index])),
     }
 
 
@@ -314,6 +383,7 @@ def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float
     c += 0.5 * np.sum(pb.w_vprior * np.sum(st.velocity**2, -1))
     c += 0.5 * np.sum(pb.w_bg_walk * np.sum(r["bg_walk"] ** 2, -1))
     c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
+    c += np.sum(_huber_cost(np.sum(pb.prior_info * r["prior"] ** 2, -1), pb.prior_k))
     return float(c)
 
 
@@ -385,8 +455,18 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
     idx = np.arange(6, 9)
     D[0, idx, idx] += 1.0 / p.gyro_bias_std**2
     g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
-    u = pb.yaw_axis0
-    D[0, _TH, _TH] += np.outer(u, u) / p.yaw_prior_std**2
+    if pb.use_gauge:
+        u = pb.yaw_axis0
+        D[0, _TH, _TH] += np.outer(u, u) / p.yaw_prior_std**2
+    # absolute-orientation priors r = Log(target^-1 q_i): dr/d(delta_i) = Jr^-1(r)  (Huber)
+    if pb.prior_index.size:
+        r_p = res["prior"]
+        info = pb.prior_info * _huber_weights(np.sum(pb.prior_info * r_p**2, -1),
+                                              pb.prior_k)[:, None]
+        J = _jr_inv(r_p)
+        np.add.at(g[:, _TH], pb.prior_index, np.einsum("kmi,km->ki", J, info * r_p))
+        Dp = np.einsum("kmi,km,kmj->kij", J, info, J)
+        np.add.at(D, (pb.prior_index, slice(0, 3), slice(0, 3)), Dp)
     return D, O, g
 
 
@@ -435,10 +515,13 @@ class Smoother:
         q0: (4,) initial orientation wxyz body -> world (tilt from the accelerometer).
         params: :class:`SmootherParams` (defaults: the project's one setting).
         q_init: optional (T, 4) initial trajectory (default: gyro integration from ``q0``).
+        priors: optional :class:`OrientationPriors` (absolute orientations at some samples,
+            e.g. from the camera); when given, the heading-gauge prior is dropped.
     """
 
     def __init__(self, samples: ImuSamples, q0: np.ndarray,
-                 params: SmootherParams | None = None, q_init: np.ndarray | None = None) -> None:
+                 params: SmootherParams | None = None, q_init: np.ndarray | None = None,
+                 priors: OrientationPriors | None = None) -> None:
         self.params = params or SmootherParams()
         self.params.validate()
         T = len(samples)
@@ -449,7 +532,7 @@ class Smoother:
         if np.any(np.diff(samples.ts) <= 0):
             raise DataError(samples.source, "timestamps must be strictly increasing")
         q0 = quat.normalize(np.asarray(q0, dtype=np.float64))
-        self._pb = _build_problem(samples, q0, self.params)
+        self._pb = _build_problem(samples, q0, self.params, priors)
         if q_init is None:
             from core.integration import integrate
 

@@ -15,12 +15,14 @@ from core.initial import initial_orientation
 from core.integration import integrate
 from core.smoother import (
     BLOCK,
+    OrientationPriors,
     Smoother,
     SmootherParams,
     SmootherState,
     _build_problem,
     _cost,
     _normal_equations,
+    _residuals,
     _retract,
     smooth,
     solve_block_tridiagonal,
@@ -61,19 +63,30 @@ def test_banded_storage_is_linear_in_T() -> None:
             np.testing.assert_allclose(ab[d, : 4 * T - d], np.diagonal(H, offset=-d))
 
 
-def _small_problem(T: int = 6, seed: int = 0):
+def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
     rng = np.random.default_rng(seed)
     ts = np.cumsum(rng.uniform(0.008, 0.012, T))
     samples = ImuSamples("x", ts, rng.normal(0, 1, (T, 3)), rng.normal(0, 1, (T, 3)))
     p = SmootherParams(huber_k=1e9, gyro_delay=0.0)
     q0 = quat.normalize(rng.normal(size=4))
-    st = SmootherState(quat.normalize(rng.normal(size=(T, 4))), rng.normal(size=(T, 3)),
-                       rng.normal(0, 0.1, (T, 3)))
-    return _build_problem(samples, q0, p), st, p
+    q = quat.normalize(rng.normal(size=(T, 4)))
+    st = SmootherState(q, rng.normal(size=(T, 3)), rng.normal(0, 0.1, (T, 3)))
+    pr = None
+    if priors:
+        # repeated index 2, per-axis and scalar sigmas, residuals inside and beyond Huber's k
+        index = np.array([0, 2, 2, T - 1])
+        near = quat.multiply(q[index], quat.from_rotvec(rng.normal(0, 0.05, (4, 3))))
+        sigma = np.array([[0.1, 0.2, 0.3], [0.5, 0.5, 0.5], [0.01, 0.02, 0.01], [0.2, 0.2, 0.1]])
+        pr = OrientationPriors(index=index, quat=near, sigma_rad=sigma, huber_k=2.0)
+    return _build_problem(samples, q0, p, pr), st, p
 
 
-def test_gradient_matches_finite_differences() -> None:
-    pb, st, p = _small_problem()
+@pytest.mark.parametrize("priors", [False, True])
+def test_gradient_matches_finite_differences(priors: bool) -> None:
+    pb, st, p = _small_problem(priors=priors)
+    if priors:  # both Huber branches are exercised
+        z = np.sqrt(np.sum(pb.prior_info * _residuals(pb, st)["prior"] ** 2, -1))
+        assert (z < pb.prior_k).any() and (z > pb.prior_k).any(), z
     _, _, g = _normal_equations(pb, st, p)
     T = st.quat.shape[0]
     num = np.zeros((T, BLOCK))
@@ -87,13 +100,18 @@ def test_gradient_matches_finite_differences() -> None:
     np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-6 * np.abs(g).max())
 
 
-def test_gauss_newton_matrix_matches_hessian_at_zero_residual() -> None:
+@pytest.mark.parametrize("priors", [False, True])
+def test_gauss_newton_matrix_matches_hessian_at_zero_residual(priors: bool) -> None:
     """With noise-free data at the truth the residuals vanish and J^T W J is the Hessian."""
     m = make_motion(duration=0.05, rate_hz=100.0, seed=3, gyro_noise=0.0, acc_noise=0.0,
                     static_seconds=0.0, amplitude=1.0)
     s = m.samples
     p = SmootherParams(gyro_timing="start", gyro_delay=0.0, velocity_std=1e6)
-    pb = _build_problem(s, m.truth[0], p)
+    pr = None
+    if priors:
+        index = np.array([1, 3, 3])
+        pr = OrientationPriors(index, m.truth[index], np.array([0.01, 0.02, 0.05]))
+    pb = _build_problem(s, m.truth[0], p, pr)
     T = len(s)
     # true velocity: integrate the exact world acceleration used by the residual
     v = np.zeros((T, 3))
@@ -116,6 +134,67 @@ def test_gauss_newton_matrix_matches_hessian_at_zero_residual() -> None:
         gm = _normal_equations(pb, _retract(st, -dx.reshape(T, BLOCK), 1.0), p)[2]
         num[:, j] = (gp - gm).reshape(-1) / (2 * h)
     np.testing.assert_allclose(H, num, rtol=1e-4, atol=1e-4 * np.abs(H).max())
+
+
+def _yaw_error_deg(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """|heading difference| (rotation about world z of est vs truth), degrees."""
+    d = quat.multiply(est, quat.conjugate(truth))  # world-frame difference
+    return np.degrees(np.abs(np.angle(np.exp(1j * 2 * np.arctan2(d[:, 3], d[:, 0])))))
+
+
+def _drifting_motion():
+    """Noisy motion whose heading drifts under integration (uncompensated z bias)."""
+    return make_motion(duration=20.0, rate_hz=100.0, seed=2, gyro_noise=0.01, acc_noise=0.01,
+                       gyro_bias=(0.0, 0.0, 0.03), amplitude=1.5)
+
+
+def test_priors_pull_heading_onto_targets() -> None:
+    m = _drifting_motion()
+    s, T = m.samples, len(m.samples)
+    q0 = initial_orientation(s)
+    free = smooth(s, q0, gyro_delay=0.0).quat
+    index = np.linspace(0, T - 1, 5).astype(int)
+    pr = OrientationPriors(index, m.truth[index], np.full(5, 0.01))
+    res = Smoother(s, q0, SmootherParams(gyro_delay=0.0), priors=pr).run()
+    e_free, e_pr = _yaw_error_deg(free, m.truth), _yaw_error_deg(res.quat, m.truth)
+    assert e_free[index].max() > 5.0, e_free[index]  # the heading has drifted without priors
+    assert e_pr[index].max() < 1.0, e_pr[index]  # the targets hold it
+    assert e_pr.mean() < 0.2 * e_free.mean(), (e_pr.mean(), e_free.mean())
+    assert np.mean(tilt_error_deg(res.quat, m.truth)) < 0.5
+
+
+def test_outlier_prior_is_down_weighted_by_huber() -> None:
+    """A 60-degree wrong heading among good priors: the quadratic loss follows it (and bends
+    its neighbours); the Huber loss caps its pull, so the error there stays a fraction."""
+    m = _drifting_motion()
+    s, T = m.samples, len(m.samples)
+    q0 = initial_orientation(s)
+    n, bad = 21, 10
+    index = np.linspace(0, T - 1, n).astype(int)
+    target = m.truth[index].copy()
+    target[bad] = quat.multiply(quat.from_rotvec(np.array([0.0, 0.0, np.radians(60.0)])),
+                                target[bad])
+    p = SmootherParams(gyro_delay=0.0)
+    at_bad, at_good = {}, {}
+    for k in (3.0, 1e9):  # Huber vs (effectively) quadratic
+        pr = OrientationPriors(index, target, np.full(n, 0.02), huber_k=k)
+        e = _yaw_error_deg(Smoother(s, q0, p, priors=pr).run().quat, m.truth)
+        at_bad[k], at_good[k] = e[index[bad]], np.delete(e[index], bad).max()
+    assert at_bad[1e9] > 20.0, at_bad  # the quadratic prior follows the outlier
+    assert at_bad[3.0] < 0.25 * at_bad[1e9], at_bad
+    assert at_good[3.0] < 2.0 and at_good[3.0] < 0.5 * at_good[1e9], at_good
+
+
+def test_priors_validation() -> None:
+    m = make_motion(duration=2.0, rate_hz=100.0, seed=1)
+    s, T = m.samples, len(m.samples)
+    q0 = initial_orientation(s)
+    ok = dict(index=np.array([0, 5]), quat=m.truth[[0, 5]], sigma_rad=np.array([0.1, 0.1]))
+    for change in ({"index": np.array([0, T])}, {"index": np.array([0.0, 5.0])},
+                   {"quat": m.truth[[0]]}, {"sigma_rad": np.array([0.1, 0.0])},
+                   {"sigma_rad": np.ones((2, 2))}, {"huber_k": -1.0}):
+        with pytest.raises(DataError):
+            Smoother(s, q0, priors=OrientationPriors(**{**ok, **change}))
 
 
 def _pgd_tilt(samples: ImuSamples, truth: np.ndarray) -> float:
