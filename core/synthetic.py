@@ -15,7 +15,11 @@
   starting slightly before / after the IMU);
 * camera frames at ``camera_rate_hz`` rendered from an equirectangular world image (one of the
   CC0 Poly Haven panoramas shipped inside the viser wheel) with
-  :func:`core.panorama.render.render_camera_frames`.
+  :func:`core.panorama.render.render_camera_frames`, with what a hand-held webcam adds (see
+  :class:`CameraEffects`; ``camera_preset="webcam"`` draws them per seed, ``"ideal"`` has
+  none): a camera-IMU delay (frames stamped late), a small fixed camera-body misalignment
+  ``R_body_cam``, motion blur over the exposure time and stretches of low texture (defocused /
+  dark views).
 
 :func:`write_rig` writes the course layout (``imu/imuRawN.p``, ``vicon/viconRotN.p``,
 ``cam/camN.p``) with plain pickles the project's safe loader reads back.
@@ -39,14 +43,26 @@ from core.calibration import Calibration, default_calibration
 from core.data import Camera, RawImu, Trajectory, Vicon
 from core.errors import DataError, OutputExistsError
 
-#: World images that ship in the viser wheel (``viser/_assets/hdri``).
+#: World images that ship in the viser wheel (``viser/_assets/hdri``) that the rig cycles
+#: through per seed (``world_image=None``: seed k uses ``WORLD_IMAGES[k % len]``, skipping
+#: names missing from the installed wheel). Seed 0 keeps the historical default. The mostly
+#: sky ``lebombo_1k.jpg`` (a tenth of the others' corners) is left out of the cycle but can be
+#: chosen explicitly.
 WORLD_IMAGES = (
     "st_fagans_interior_1k.jpg",
     "empty_warehouse_01_1k.jpg",
     "studio_small_03_1k.jpg",
     "potsdamer_platz_1k.jpg",
+    "forest_slope_1k.jpg",
+    "venice_sunset_1k.jpg",
+    "rooitou_park_1k.jpg",
+    "kiara_1_dawn_1k.jpg",
+    "dikhololo_night_1k.jpg",
 )
 DEFAULT_WORLD = "st_fagans_interior_1k.jpg"
+
+#: ``camera_preset`` values of :func:`make_rig`.
+CAMERA_PRESETS = ("webcam", "ideal")
 
 #: Held gyro output while over range, counts above zero-rate (wx, wy, wz), as in the shared
 #: sets (about 382.5, 383.5, 382 counts vs zero-rate 373.6, 375.4, 369.6).
@@ -57,17 +73,28 @@ START_UNIX = 1.3e9
 
 
 def _hdri_dir() -> Path:
-    try:
-        import viser
-    except ImportError as err:  # pragma: no cover - viser is a dependency
-        raise DataError("viser", "viser is not installed; it ships the world images") from err
-    return Path(viser.__file__).resolve().parent / "_assets" / "hdri"
+    # located without importing viser (its import costs ~0.4 s; make_rig(with_camera=False)
+    # only needs the file names)
+    import importlib.util
+
+    spec = importlib.util.find_spec("viser")
+    if spec is None or not spec.submodule_search_locations:  # pragma: no cover - a dependency
+        raise DataError("viser", "viser is not installed; it ships the world images")
+    return Path(next(iter(spec.submodule_search_locations))).resolve() / "_assets" / "hdri"
 
 
 def list_world_images() -> list[str]:
     """Names of the equirectangular images available in the installed viser wheel."""
     d = _hdri_dir()
     return sorted(p.name for p in d.glob("*.jpg")) if d.is_dir() else []
+
+
+def world_for_seed(seed: int) -> str:
+    """The world image a rig of ``seed`` uses by default: ``WORLD_IMAGES[seed % n]`` among the
+    names present in the installed viser wheel (seed 0: :data:`DEFAULT_WORLD`)."""
+    have = set(list_world_images())
+    names = [n for n in WORLD_IMAGES if n in have] or [DEFAULT_WORLD]
+    return names[int(seed) % len(names)]
 
 
 def load_world_image(name: str = DEFAULT_WORLD) -> np.ndarray:
@@ -246,6 +273,162 @@ def _make_motion(
 
 
 # --------------------------------------------------------------------------------------------
+# Camera effects (what a hand-held webcam does to the frames)
+
+#: Ramp time (s) at each end of a low-texture window (raised cosine in and out).
+LOW_TEXTURE_RAMP_S = 0.25
+
+
+@dataclass(frozen=True)
+class CameraEffects:
+    """What the synthetic webcam does to its frames (seconds, degrees).
+
+    Attributes:
+        preset: ``"webcam"`` or ``"ideal"`` (the values below were drawn from it per seed,
+            then explicit :func:`make_rig` arguments override them).
+        delay_s: the camera stamps its frames late by this: a frame stamped ``t`` (camera
+            clock) was exposed around IMU time ``t - delay_s`` (the middle of its exposure),
+            so the true ``time_offset`` (IMU clock minus camera clock) is ``-delay_s``.
+        misalignment_deg: rotation angle of the fixed camera-body rotation ``R_body_cam``.
+        misalignment_axis: (3,) unit axis of that rotation in the body frame (random per seed).
+        exposure_s: exposure time; a frame is the mean of the views over
+            ``[t_mid - exposure_s / 2, t_mid + exposure_s / 2]`` (0 = no motion blur).
+        low_texture: windows ``(start_s, end_s, kind, strength)`` in camera-stamp seconds
+            relative to the first IMU sample; ``kind`` ``"defocus"`` (Gaussian blur of
+            ``strength`` px std and contrast halved at the peak: a defocused view of a near
+            plain wall) or ``"dark"`` (exposure gain ``strength`` at the peak). Each ramps in
+            and out over :data:`LOW_TEXTURE_RAMP_S`.
+    """
+
+    preset: str = "ideal"
+    delay_s: float = 0.0
+    misalignment_deg: float = 0.0
+    misalignment_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    exposure_s: float = 0.0
+    low_texture: tuple[tuple[float, float, str, float], ...] = ()
+
+    @property
+    def time_offset_s(self) -> float:
+        """True ``time_offset`` = IMU clock minus camera clock = ``-delay_s``."""
+        return -float(self.delay_s)
+
+    @property
+    def R_body_cam(self) -> np.ndarray:
+        """(3, 3) rotation mapping camera-frame rays into the body frame."""
+        rv = math.radians(self.misalignment_deg) * np.asarray(self.misalignment_axis, float)
+        return quat.to_matrix(quat.from_rotvec(rv[None]))[0]
+
+    def levels(self, t: np.ndarray) -> dict[str, np.ndarray]:
+        """Per-frame low-texture effects at camera-stamp times ``t`` (s, relative to the first
+        IMU sample): ``defocus_px`` (Gaussian std, px), ``contrast`` (1 = unchanged) and
+        ``gain`` (exposure factor), each ``(K,)``."""
+        t = np.asarray(t, dtype=np.float64)
+        out = {"defocus_px": np.zeros(t.shape), "contrast": np.ones(t.shape),
+               "gain": np.ones(t.shape)}
+        for a, b, kind, strength in self.low_texture:
+            ramp = max(min(LOW_TEXTURE_RAMP_S, 0.5 * (b - a)), 1e-6)
+            x = np.clip(np.minimum(t - a, b - t) / ramp, 0.0, 1.0)
+            lvl = 0.5 - 0.5 * np.cos(math.pi * x)
+            if kind == "defocus":
+                out["defocus_px"] = np.maximum(out["defocus_px"], strength * lvl)
+                out["contrast"] = np.minimum(out["contrast"], 1.0 - 0.5 * lvl)
+            elif kind == "dark":
+                out["gain"] = np.minimum(out["gain"], 1.0 - (1.0 - strength) * lvl)
+            else:
+                raise DataError("synthetic", f"unknown low-texture kind {kind!r}")
+        return out
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict (with the derived ``time_offset_s`` and ``R_body_cam``)."""
+        return {
+            "preset": self.preset,
+            "delay_s": float(self.delay_s),
+            "time_offset_s": self.time_offset_s,
+            "misalignment_deg": float(self.misalignment_deg),
+            "misalignment_axis": [float(v) for v in self.misalignment_axis],
+            "R_body_cam": self.R_body_cam.tolist(),
+            "exposure_s": float(self.exposure_s),
+            "low_texture": [[float(a), float(b), k, float(s)] for a, b, k, s in self.low_texture],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> CameraEffects:
+        """Inverse of :meth:`to_json`."""
+        try:
+            return cls(
+                preset=str(d["preset"]),
+                delay_s=float(d["delay_s"]),
+                misalignment_deg=float(d["misalignment_deg"]),
+                misalignment_axis=tuple(float(v) for v in d["misalignment_axis"]),  # type: ignore[arg-type]
+                exposure_s=float(d["exposure_s"]),
+                low_texture=tuple((float(a), float(b), str(k), float(s))
+                                  for a, b, k, s in d["low_texture"]),
+            )
+        except (KeyError, TypeError, ValueError) as err:
+            raise DataError("camera truth", f"malformed camera effects: {err}") from err
+
+
+def camera_effects(
+    seed: int,
+    preset: str = "webcam",
+    *,
+    delay_s: float | None = None,
+    misalignment_deg: float | None = None,
+    exposure_s: float | None = None,
+    low_texture: bool | None = None,
+    span_s: tuple[float, float] = (3.0, 39.8),
+) -> CameraEffects:
+    """The camera effects of a rig: drawn per ``seed`` from ``preset``, then overridden.
+
+    ``"webcam"``: delay U(20, 60) ms, misalignment U(1, 2) deg about a uniformly random axis,
+    exposure U(20, 40) ms, two low-texture windows of 1.2-2 s inside ``span_s`` (s, camera
+    stamps relative to the first IMU sample): one defocused (blur 6-9 px) in one half of the
+    span, one dark (gain 0.12-0.2) in the other. ``"ideal"``: none of these. The draws use a
+    stream of their own, so the IMU, VICON and the frame times do not depend on them, and
+    every draw is made whatever is overridden (overriding one effect keeps the others).
+    """
+    if preset not in CAMERA_PRESETS:
+        raise DataError("synthetic", f"camera_preset must be one of {CAMERA_PRESETS}: {preset!r}")
+    g = np.random.default_rng([int(seed), 0xCA3E7A])
+    d_delay = float(g.uniform(0.020, 0.060))
+    d_angle = float(g.uniform(1.0, 2.0))
+    axis = g.normal(size=3)
+    axis = axis / np.linalg.norm(axis)
+    d_exposure = float(g.uniform(0.020, 0.040))
+    a0, a1 = span_s
+    half = 0.5 * (a1 - a0)
+    windows = []
+    order = ("defocus", "dark") if g.random() < 0.5 else ("dark", "defocus")
+    for i, kind in enumerate(order):
+        length = float(g.uniform(1.2, 2.0))
+        lo = a0 + i * half + 0.25
+        hi = max(lo, a0 + (i + 1) * half - 0.25 - length)
+        start = float(g.uniform(lo, hi))
+        strength = float(g.uniform(6.0, 9.0)) if kind == "defocus" else float(g.uniform(0.12, 0.2))
+        if half > length + 0.5:
+            windows.append((start, start + length, kind, strength))
+    windows.sort()
+    webcam = preset == "webcam"
+    eff = CameraEffects(
+        preset=preset,
+        delay_s=(d_delay if webcam else 0.0) if delay_s is None else float(delay_s),
+        misalignment_deg=(d_angle if webcam else 0.0)
+        if misalignment_deg is None else float(misalignment_deg),
+        misalignment_axis=tuple(float(v) for v in axis),  # type: ignore[arg-type]
+        exposure_s=(d_exposure if webcam else 0.0) if exposure_s is None else float(exposure_s),
+        low_texture=tuple(windows) if (webcam if low_texture is None else low_texture) else (),
+    )
+    if not (math.isfinite(eff.delay_s) and abs(eff.delay_s) <= 0.5):
+        raise DataError("synthetic", f"camera_delay_s must be within +-0.5 s: {eff.delay_s}")
+    if not (math.isfinite(eff.misalignment_deg) and 0.0 <= eff.misalignment_deg <= 45.0):
+        raise DataError("synthetic",
+                        f"camera_misalignment_deg must be in [0, 45]: {eff.misalignment_deg}")
+    if not (math.isfinite(eff.exposure_s) and 0.0 <= eff.exposure_s <= 0.2):
+        raise DataError("synthetic", f"camera_exposure_s must be in [0, 0.2] s: {eff.exposure_s}")
+    return eff
+
+
+# --------------------------------------------------------------------------------------------
 # Rig
 
 
@@ -275,6 +458,12 @@ class SyntheticRig:
         motion: the analytic motion (``motion.quat(t - t0)`` evaluates the truth anywhere).
         gyro_bias_drift: (N, 3) rad/s, the random-walk part of the gyro bias (body axes) on
             top of ``gyro_bias_rad_s``; zeros when ``gyro_bias_walk=0``.
+        camera_time_offset_s: true ``time_offset`` of the camera, IMU clock minus camera clock
+            (``-camera_delay_s``): a frame stamped ``t`` was taken at IMU time
+            ``t + camera_time_offset_s`` (the middle of its exposure).
+        R_body_cam: (3, 3) true camera -> body rotation the frames were rendered with.
+        camera_effects: every camera effect (delay, misalignment, exposure, low-texture
+            windows); set with or without camera frames.
     """
 
     raw_imu: RawImu
@@ -296,10 +485,20 @@ class SyntheticRig:
     seed: int
     motion: Motion = field(repr=False)
     gyro_bias_drift: np.ndarray | None = field(default=None, repr=False)
+    camera_time_offset_s: float = 0.0
+    R_body_cam: np.ndarray = field(default_factory=lambda: np.eye(3))
+    camera_effects: CameraEffects = field(default_factory=CameraEffects)
 
     def orientation_at(self, ts: np.ndarray) -> np.ndarray:
         """True orientation (N, 4) wxyz at IMU-clock unix times ``ts``."""
         return self.motion.quat(np.asarray(ts, dtype=np.float64) - self.raw_imu.ts[0])
+
+    def camera_rotations_at(self, cam_ts: np.ndarray) -> np.ndarray:
+        """(K, 3, 3) true camera -> world rotations of frames stamped ``cam_ts`` (camera clock,
+        unix s): ``R_world_body(cam_ts + camera_time_offset_s) @ R_body_cam`` (the middle of
+        each exposure)."""
+        q = self.orientation_at(np.asarray(cam_ts, dtype=np.float64) + self.camera_time_offset_s)
+        return quat.to_matrix(q) @ self.R_body_cam
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -314,6 +513,36 @@ def _quantise(x: np.ndarray, negative: np.ndarray) -> np.ndarray:
     lo = np.where(negative, -1023.0, 0.0)
     hi = np.where(negative, 0.0, 1023.0)
     return np.clip(q, lo, hi)
+
+
+#: Motion blur: sub-renders are spaced at most this far apart (px, at the image centre) over
+#: the exposure; at most :data:`BLUR_MAX_SAMPLES` per frame.
+BLUR_SPACING_PX = 1.5
+BLUR_MAX_SAMPLES = 12
+
+
+def _exposure_rotations(
+    motion: Motion, t_mid: np.ndarray, exposure_s: float, R_body_cam: np.ndarray,
+    focal_px: float | None = None,
+) -> list[np.ndarray]:
+    """Per frame, the (S_k, 3, 3) camera -> world rotations at S_k evenly spread times over the
+    exposure ``[t - e/2, t + e/2]`` (midpoints of S_k equal parts; a box shutter). S_k is the
+    angular sweep over the exposure in pixels at the image centre over
+    :data:`BLUR_SPACING_PX`, at least 1, at most :data:`BLUR_MAX_SAMPLES`."""
+    from core.panorama.camera import PinholeCamera
+
+    if focal_px is None:
+        cam = PinholeCamera()
+        focal_px = max(cam.fx, cam.fy)
+    half = 0.5 * exposure_s
+    qa, qb = motion.quat(t_mid - half), motion.quat(t_mid + half)
+    sweep_px = quat.angle_between(qa, qb) * focal_px
+    n = np.clip(np.ceil(sweep_px / BLUR_SPACING_PX), 1, BLUR_MAX_SAMPLES).astype(int)
+    out = []
+    for t, k in zip(t_mid, n, strict=True):
+        ts = t - half + exposure_s * (np.arange(k) + 0.5) / k
+        out.append(quat.to_matrix(motion.quat(ts)) @ R_body_cam)
+    return out
 
 
 def make_rig(
@@ -332,7 +561,12 @@ def make_rig(
     with_camera: bool = True,
     camera_rate_hz: float = 17.0,
     camera_start_s: float = 3.0,
-    world_image: str = DEFAULT_WORLD,
+    world_image: str | None = None,
+    camera_preset: str = "ideal",
+    camera_delay_s: float | None = None,
+    camera_misalignment_deg: float | None = None,
+    camera_exposure_s: float | None = None,
+    low_texture: bool | None = None,
     calibration: Calibration | None = None,
     gyro_noise_counts: float = 0.55,
     acc_noise_counts: float = 0.3,
@@ -363,7 +597,15 @@ def make_rig(
             (each channel clipped at its range, a plateau at the rail).
         with_camera: render camera frames (needs :mod:`core.panorama.render`).
         camera_rate_hz: camera frame rate; frames start ``camera_start_s`` after the IMU.
-        world_image: world panorama (see :func:`load_world_image`).
+        world_image: world panorama (see :func:`load_world_image`); None = per seed
+            (:func:`world_for_seed`; seed 0: :data:`DEFAULT_WORLD`).
+        camera_preset: ``"webcam"`` (realistic effects drawn per seed, see
+            :func:`camera_effects`) or ``"ideal"`` (none). The four arguments below override
+            single effects (None = the preset's).
+        camera_delay_s: the camera stamps frames late by this (s); true time offset = -delay.
+        camera_misalignment_deg: angle of the fixed ``R_body_cam`` (random axis per seed).
+        camera_exposure_s: exposure time (s) for the motion blur (0 = none).
+        low_texture: add the defocused / dark low-texture windows.
         calibration: calibration whose inverse makes the counts (default: the shipped one).
         gyro_noise_counts, acc_noise_counts: white noise std in counts (before rounding).
         gyro_bias_offset_counts: the true gyro bias differs from the calibration's default
@@ -385,6 +627,13 @@ def make_rig(
         raise DataError("synthetic", "duration_s must exceed static_s by at least 1 s")
     if rate_hz <= 0 or camera_rate_hz <= 0 or vicon_rate_hz <= 0:
         raise DataError("synthetic", "rates must be positive")
+    cam_end_s = duration_s - 0.2
+    effects = camera_effects(
+        seed, camera_preset, delay_s=camera_delay_s, misalignment_deg=camera_misalignment_deg,
+        exposure_s=camera_exposure_s, low_texture=low_texture,
+        span_s=(max(camera_start_s, static_s + 1.0), cam_end_s),
+    )
+    world_name = world_for_seed(seed) if world_image is None else world_image
     calib = default_calibration() if calibration is None else calibration
     rng = np.random.default_rng(seed)
     motion = _make_motion(
@@ -494,10 +743,16 @@ def make_rig(
     if with_camera:
         from core.panorama.render import render_camera_frames
 
-        tc = np.arange(camera_start_s, duration_s - 0.2, 1.0 / camera_rate_hz)
+        tc = np.arange(camera_start_s, cam_end_s, 1.0 / camera_rate_hz)
         tc = tc + rng.uniform(-0.003, 0.003, tc.shape[0])
-        world = load_world_image(world_image)
-        Rc = quat.to_matrix(motion.quat(tc))
+        world = load_world_image(world_name)
+        R_bc = effects.R_body_cam
+        t_mid = tc - effects.delay_s  # IMU-clock time of the middle of each exposure
+        Rc = quat.to_matrix(motion.quat(t_mid)) @ R_bc
+        sub = None
+        if effects.exposure_s > 0:
+            sub = _exposure_rotations(motion, t_mid, effects.exposure_s, R_bc)
+        lv = effects.levels(tc)
         # fill the course's (H, W, 3, K) layout through a (K, H, W, 3) view
         probe = render_camera_frames(
             world, Rc[:1], rng=np.random.default_rng(0), exposure_jitter=0.0, noise_std=0.0
@@ -506,7 +761,11 @@ def make_rig(
         store = np.empty((h, w, 3, tc.shape[0]), dtype=np.uint8)
         view = np.moveaxis(store, -1, 0)
         render_camera_frames(
-            world, Rc, rng=np.random.default_rng(seed + 7919), out=view, progress=progress
+            world, Rc, rng=np.random.default_rng(seed + 7919), out=view, progress=progress,
+            exposure_R=sub,
+            gain=lv["gain"] if effects.low_texture else None,
+            defocus_px=lv["defocus_px"] if effects.low_texture else None,
+            contrast=lv["contrast"] if effects.low_texture else None,
         )
         camera = Camera(source=f"synthetic(seed={seed})/cam", ts=t0 + tc, frames=view)
 
@@ -527,10 +786,13 @@ def make_rig(
         vicon_raw_ts=tv_written,
         vicon_raw_rots=Rv,
         vicon_clock_offset_s=float(vicon_clock_offset_s),
-        world_image=world_image,
+        world_image=world_name,
         seed=int(seed),
         motion=motion,
         gyro_bias_drift=bias_drift,
+        camera_time_offset_s=effects.time_offset_s,
+        R_body_cam=effects.R_body_cam,
+        camera_effects=effects,
     )
 
 

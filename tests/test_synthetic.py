@@ -204,3 +204,66 @@ def test_synth_cli(tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
     assert main(["synth", "--out", str(out), "--no-camera", "--duration", "8", "--force",
                  "--quiet"]) == 0
+
+
+# --------------------------------------------------------------------------------------------
+# The webcam effects
+
+
+def _short_cam_rig(seed=2, **kw):
+    return make_rig(seed, duration_s=8.0, static_s=2.0, camera_rate_hz=3.0, camera_start_s=2.5,
+                    **kw)
+
+
+def _mad(a, b):
+    return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).mean())
+
+
+def _fastest_frame(rig):
+    w = np.linalg.norm(rig.motion.omega_body(rig.camera.ts - rig.raw_imu.ts[0]), axis=1)
+    return int(np.argmax(w)), float(np.degrees(w.max()))
+
+
+def test_camera_delay_stamps_frames_late():
+    from core.panorama import render_view
+
+    delay = 0.05
+    rig = _short_cam_rig(camera_preset="ideal", camera_delay_s=delay)
+    assert rig.camera_time_offset_s == -delay
+    np.testing.assert_array_equal(rig.R_body_cam, np.eye(3))
+    ideal = _short_cam_rig(camera_preset="ideal")
+    np.testing.assert_array_equal(rig.camera.ts, ideal.camera.ts)  # same stamps, later views
+    np.testing.assert_array_equal(rig.raw_imu.counts, ideal.raw_imu.counts)
+    k, speed = _fastest_frame(rig)
+    assert speed > 20.0  # deg/s: 50 ms are > 1 deg, several pixels
+    world = load_world_image(rig.world_image)
+    t = rig.camera.ts[k] - rig.raw_imu.ts[0]
+
+    def view_at(tt):
+        return render_view(world, quat.to_matrix(rig.motion.quat(np.array([tt])))[0])
+
+    err = {dt: _mad(rig.camera.frames[k], view_at(t + dt)) for dt in (-2 * delay, -delay, 0.0)}
+    assert err[-delay] < 0.6 * min(err[0.0], err[-2 * delay]), err
+    # the rig's own truth helper gives the same rotation (stamp + time offset)
+    R = rig.camera_rotations_at(rig.camera.ts[k : k + 1])[0]
+    assert _mad(rig.camera.frames[k], render_view(world, R)) < 1.05 * err[-delay]
+
+
+def test_camera_misalignment_rotates_the_view():
+    from core.panorama import render_view
+
+    rig = _short_cam_rig(camera_preset="ideal", camera_misalignment_deg=2.0)
+    Rbc = rig.R_body_cam
+    np.testing.assert_allclose(Rbc @ Rbc.T, np.eye(3), atol=1e-12)
+    assert abs(np.degrees(np.arccos((np.trace(Rbc) - 1) / 2)) - 2.0) < 1e-9
+    assert rig.camera_time_offset_s == 0.0
+    other = _short_cam_rig(seed=3, camera_preset="ideal", camera_misalignment_deg=2.0)
+    assert not np.allclose(other.R_body_cam, Rbc)  # a random axis per seed
+    world = load_world_image(rig.world_image)
+    k = len(rig.camera) // 2
+    R_wb = quat.to_matrix(rig.orientation_at(rig.camera.ts[k : k + 1]))[0]
+    err_with = _mad(rig.camera.frames[k], render_view(world, R_wb @ Rbc))
+    err_without = _mad(rig.camera.frames[k], render_view(world, R_wb))
+    assert err_with < 0.6 * err_without, (err_with, err_without)
+    np.testing.assert_allclose(rig.camera_rotations_at(rig.camera.ts[k : k + 1])[0], R_wb @ Rbc,
+                               atol=1e-6)

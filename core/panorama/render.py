@@ -5,13 +5,14 @@ projection convention of :mod:`core.panorama.projection` (column ``W (0.5 - lon/
 ``H (0.5 - lat/pi)``). A frame is rendered by casting the camera's body rays through the
 body -> world rotation ``R`` and sampling the world image bilinearly (wrapping in longitude and
 over the poles). :func:`render_camera_frames` adds a slowly varying per-frame exposure gain and
-pixel noise, reproducibly from a seeded generator.
+pixel noise, reproducibly from a seeded generator, and optionally what a webcam adds: motion
+blur (the mean of sub-renders over the exposure), defocus, contrast loss and darker exposure.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -117,12 +118,21 @@ def render_camera_frames(
     noise_std: float = 2.0,
     out: np.ndarray | None = None,
     progress: bool | Iterable = False,
+    *,
+    exposure_R: Sequence[np.ndarray] | None = None,
+    gain: np.ndarray | None = None,
+    defocus_px: np.ndarray | None = None,
+    contrast: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render camera frames ``(K, h, w, 3)`` uint8 through the camera model.
 
-    Bilinear sampling of the world image, then per frame ``clip(g_k * frame + noise)`` with
-    ``g_k`` a slowly varying exposure gain (log-gain AR(1), std ``exposure_jitter``) and
-    Gaussian pixel noise of ``noise_std`` grey levels. Deterministic for a seeded ``rng``.
+    Bilinear sampling of the world image (or, with ``exposure_R``, the mean of the views at
+    the sub-exposure rotations: motion blur), then optional per-frame defocus (Gaussian blur)
+    and contrast loss (blend towards the frame's mean colour), then per frame
+    ``clip(g_k * frame + noise)`` with ``g_k`` a slowly varying exposure gain (log-gain AR(1),
+    std ``exposure_jitter``, times ``gain``) and Gaussian pixel noise of ``noise_std`` grey
+    levels. Deterministic for a seeded ``rng``; the random draws do not depend on the optional
+    effects, so a frame they leave alone is bit-identical to a render without them.
 
     Args:
         world_rgb: (H, W, 3) uint8 equirectangular world image.
@@ -134,14 +144,34 @@ def render_camera_frames(
         out: optional (K, h, w, 3) uint8 array to fill (may be a view of the course's
             (h, w, 3, K) layout); frames are written one at a time.
         progress: show a tqdm progress bar.
+        exposure_R: optional K arrays ``(S_k, 3, 3)``: rotations body -> world over frame k's
+            exposure; the frame is the mean of their views (``R[k]`` is then unused; S_k = 1
+            renders that one rotation).
+        gain: optional (K,) extra exposure factors (e.g. < 1 for a dark stretch).
+        defocus_px: optional (K,) Gaussian blur std in pixels (0 or < 0.3 = none).
+        contrast: optional (K,) contrast factors: ``mean + c (frame - mean)`` (1 = none).
     """
     R = np.asarray(R, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3):
         raise DataError("rotations", f"expected (K, 3, 3), got {R.shape}")
+    k = R.shape[0]
+    if exposure_R is not None:
+        if len(exposure_R) != k:
+            raise DataError("exposure_R", f"expected {k} arrays, got {len(exposure_R)}")
+        exposure_R = [np.asarray(e, dtype=np.float64) for e in exposure_R]
+        for e in exposure_R:
+            if e.ndim != 3 or e.shape[1:] != (3, 3) or e.shape[0] < 1:
+                raise DataError("exposure_R", f"expected (S, 3, 3) with S >= 1, got {e.shape}")
+    per_frame = {}
+    for name, arr in (("gain", gain), ("defocus_px", defocus_px), ("contrast", contrast)):
+        if arr is not None:
+            a = np.asarray(arr, dtype=np.float64).reshape(-1)
+            if a.shape != (k,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+                raise DataError(name, f"expected ({k},) finite values >= 0, got {a.shape}")
+            per_frame[name] = a
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(
         0 if rng is None else rng)
     rend = _Renderer(world_rgb, camera)
-    k = R.shape[0]
     shape = (k, rend.camera.height, rend.camera.width, 3)
     if out is None:
         out = np.empty(shape, dtype=np.uint8)
@@ -160,6 +190,10 @@ def render_camera_frames(
     block = 64 if transposed else 1
     blk = np.empty((block, *shape[1:]), dtype=np.uint8)
     fbuf = np.empty(shape[1:], dtype=np.float32)
+    sub = np.empty(shape[1:], dtype=np.uint8)
+    g_extra = per_frame.get("gain")
+    sigmas = per_frame.get("defocus_px")
+    contr = per_frame.get("contrast")
     bar = None
     if progress:
         from tqdm import tqdm
@@ -171,9 +205,39 @@ def render_camera_frames(
             dst = blk[i - b0] if transposed else out[i]
             if not dst.flags.c_contiguous:
                 dst = blk[0]
-            rend.view(R[i], dst=dst)
-            if pool is not None or gains[i] != 1.0:
-                np.multiply(dst, np.float32(gains[i]), out=fbuf, dtype=np.float32)
+            g = float(gains[i]) * (1.0 if g_extra is None else float(g_extra[i]))
+            subs = None if exposure_R is None else exposure_R[i]
+            blurred = subs is not None and subs.shape[0] > 1
+            sigma = 0.0 if sigmas is None else float(sigmas[i])
+            c = 1.0 if contr is None else float(contr[i])
+            if blurred:
+                fbuf.fill(0.0)
+                for Rs in subs:
+                    rend.view(Rs, dst=sub)
+                    cv2.accumulate(sub, fbuf)
+                fbuf *= np.float32(1.0 / subs.shape[0])
+            else:
+                rend.view(R[i] if subs is None else subs[0], dst=dst)
+            if blurred or sigma >= 0.3 or c != 1.0:
+                if not blurred:
+                    fbuf[...] = dst
+                if sigma >= 0.3:
+                    cv2.GaussianBlur(fbuf, (0, 0), sigma, dst=fbuf,
+                                     borderType=cv2.BORDER_REFLECT)
+                if c != 1.0:
+                    mean = fbuf.reshape(-1, 3).mean(axis=0)
+                    fbuf -= mean
+                    fbuf *= np.float32(c)
+                    fbuf += mean
+                fbuf *= np.float32(g)
+                if pool is not None:
+                    off = int(gen.integers(0, 3 * size))
+                    fbuf += pool[off:off + size].reshape(shape[1:])
+                fbuf += 0.5
+                np.clip(fbuf, 0.0, 255.0, out=fbuf)
+                dst[...] = fbuf
+            elif pool is not None or g != 1.0:
+                np.multiply(dst, np.float32(g), out=fbuf, dtype=np.float32)
                 if pool is not None:
                     off = int(gen.integers(0, 3 * size))
                     fbuf += pool[off:off + size].reshape(shape[1:])
