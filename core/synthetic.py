@@ -277,6 +277,9 @@ def _make_motion(
 
 #: Ramp time (s) at each end of a low-texture window (raised cosine in and out).
 LOW_TEXTURE_RAMP_S = 0.25
+#: A dark stretch also smears detail by this much (Gaussian std, px, at the peak), as a
+#: webcam's longer exposure and noise reduction do in low light.
+DARK_SMEAR_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -296,8 +299,8 @@ class CameraEffects:
         low_texture: windows ``(start_s, end_s, kind, strength)`` in camera-stamp seconds
             relative to the first IMU sample; ``kind`` ``"defocus"`` (Gaussian blur of
             ``strength`` px std and contrast halved at the peak: a defocused view of a near
-            plain wall) or ``"dark"`` (exposure gain ``strength`` at the peak). Each ramps in
-            and out over :data:`LOW_TEXTURE_RAMP_S`.
+            plain wall) or ``"dark"`` (exposure gain ``strength`` at the peak, detail smeared
+            by :data:`DARK_SMEAR_PX`). Each ramps in and out over :data:`LOW_TEXTURE_RAMP_S`.
     """
 
     preset: str = "ideal"
@@ -334,6 +337,7 @@ class CameraEffects:
                 out["contrast"] = np.minimum(out["contrast"], 1.0 - 0.5 * lvl)
             elif kind == "dark":
                 out["gain"] = np.minimum(out["gain"], 1.0 - (1.0 - strength) * lvl)
+                out["defocus_px"] = np.maximum(out["defocus_px"], DARK_SMEAR_PX * lvl)
             else:
                 raise DataError("synthetic", f"unknown low-texture kind {kind!r}")
         return out
@@ -383,7 +387,7 @@ def camera_effects(
     ``"webcam"``: delay U(20, 60) ms, misalignment U(1, 2) deg about a uniformly random axis,
     exposure U(20, 40) ms, two low-texture windows of 1.2-2 s inside ``span_s`` (s, camera
     stamps relative to the first IMU sample): one defocused (blur 6-9 px) in one half of the
-    span, one dark (gain 0.12-0.2) in the other. ``"ideal"``: none of these. The draws use a
+    span, one dark (gain 0.1-0.16) in the other. ``"ideal"``: none of these. The draws use a
     stream of their own, so the IMU, VICON and the frame times do not depend on them, and
     every draw is made whatever is overridden (overriding one effect keeps the others).
     """
@@ -404,7 +408,7 @@ def camera_effects(
         lo = a0 + i * half + 0.25
         hi = max(lo, a0 + (i + 1) * half - 0.25 - length)
         start = float(g.uniform(lo, hi))
-        strength = float(g.uniform(6.0, 9.0)) if kind == "defocus" else float(g.uniform(0.12, 0.2))
+        strength = float(g.uniform(6.0, 9.0)) if kind == "defocus" else float(g.uniform(0.1, 0.16))
         if half > length + 0.5:
             windows.append((start, start + length, kind, strength))
     windows.sort()

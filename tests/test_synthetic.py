@@ -267,3 +267,53 @@ def test_camera_misalignment_rotates_the_view():
     assert err_with < 0.6 * err_without, (err_with, err_without)
     np.testing.assert_allclose(rig.camera_rotations_at(rig.camera.ts[k : k + 1])[0], R_wb @ Rbc,
                                atol=1e-6)
+
+
+def _sharpness(frame):
+    import cv2
+
+    return float(cv2.Laplacian(cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY), cv2.CV_64F).var())
+
+
+def test_motion_blur_during_rotation_only():
+    kw = dict(duration_s=8.0, static_s=3.0, camera_rate_hz=3.0, camera_start_s=1.0,
+              camera_preset="ideal")
+    sharp = make_rig(2, **kw)
+    blurred = make_rig(2, camera_exposure_s=0.04, **kw)
+    assert blurred.camera_effects.exposure_s == 0.04
+    t = sharp.camera.ts - sharp.raw_imu.ts[0]
+    static = t < 3.0 - 0.03
+    assert static.sum() >= 4
+    np.testing.assert_array_equal(blurred.camera.frames[static], sharp.camera.frames[static])
+    k, speed = _fastest_frame(sharp)
+    assert speed > 40.0  # deg/s: 40 ms sweep more than 1.6 deg, ~8 px
+    assert _sharpness(blurred.camera.frames[k]) < 0.8 * _sharpness(sharp.camera.frames[k])
+    moving = ~static
+    ratio = [_sharpness(b) / _sharpness(s)
+             for b, s in zip(blurred.camera.frames[moving], sharp.camera.frames[moving],
+                             strict=True)]
+    assert np.median(ratio) < 0.95 and max(ratio) < 1.05
+
+
+def test_low_texture_stretches_have_few_corners():
+    import cv2
+
+    rig = make_rig(4, duration_s=14.0, static_s=2.0, camera_rate_hz=3.0, camera_start_s=2.5,
+                   camera_preset="ideal", low_texture=True)
+    windows = rig.camera_effects.low_texture
+    assert sorted(w[2] for w in windows) == ["dark", "defocus"]
+    assert make_rig(4, duration_s=14.0, with_camera=False).camera_effects.low_texture == ()
+    t = rig.camera.ts - rig.raw_imu.ts[0]
+    fast = cv2.FastFeatureDetector_create()
+    corners = np.array([len(fast.detect(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)))
+                        for f in rig.camera.frames])
+    inside = np.zeros(t.shape, bool)
+    for a, b, kind, _ in windows:
+        deep = (t > a + 0.3) & (t < b - 0.3)  # past the ramps
+        assert deep.sum() >= 2, (kind, a, b)
+        assert corners[deep].max() < 0.25 * np.median(corners[(t < a - 1) | (t > b + 1)]), kind
+        inside |= (t > a) & (t < b)
+    assert np.median(corners[~inside]) > 80
+    lv = rig.camera_effects.levels(t)
+    assert lv["gain"].min() < 0.25 and lv["defocus_px"].max() > 5.0
+    assert np.all(lv["gain"][~inside] == 1.0) and np.all(lv["defocus_px"][~inside] == 0.0)
