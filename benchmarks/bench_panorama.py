@@ -138,7 +138,7 @@ def main() -> None:
         st.add(clean[k], ori.R[k] @ err)
     print(f"\nPSNR with a 3 deg yaw error (spherical, last): {masked_psnr(st.image(), gt):.2f} dB")
     # the quality figure: the embedded rig stitched with its own VICON rotations
-    rig0 = make_rig(seed=0)
+    rig0 = make_rig(seed=0, camera_preset="ideal")  # VICON rotations at the true frame times
     cam0 = rig0.camera
     ori_v = rotations_from_matrices(cam0.ts, rig0.vicon.ts, rig0.vicon.rots)
     ori_t = frame_orientations(cam0.ts, rig0.truth.ts, rig0.truth.quat)

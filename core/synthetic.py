@@ -30,6 +30,7 @@ z up; the accelerometer reads ``R^T (e3 + a_lin)`` in g (+1 g on the up axis at 
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import pickle
@@ -504,6 +505,15 @@ class SyntheticRig:
         q = self.orientation_at(np.asarray(cam_ts, dtype=np.float64) + self.camera_time_offset_s)
         return quat.to_matrix(q) @ self.R_body_cam
 
+    def camera_trajectory(self) -> Trajectory:
+        """The true camera orientation as a trajectory on the camera clock: at
+        ``truth.ts - camera_time_offset_s``, quaternions (wxyz camera -> world)
+        ``truth.quat * q(R_body_cam)``. Stitching the frames with it (time offset 0, identity
+        camera rotation) places each frame at its true orientation (middle of the exposure)."""
+        q_bc = quat.from_matrix(self.R_body_cam[None])
+        q = quat.multiply(self.truth.quat, np.broadcast_to(q_bc, self.truth.quat.shape))
+        return Trajectory(ts=self.truth.ts - self.camera_time_offset_s, quat=q)
+
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     m = np.concatenate([[False], np.asarray(mask, bool), [False]]).astype(np.int8)
@@ -566,7 +576,7 @@ def make_rig(
     camera_rate_hz: float = 17.0,
     camera_start_s: float = 3.0,
     world_image: str | None = None,
-    camera_preset: str = "ideal",
+    camera_preset: str = "webcam",
     camera_delay_s: float | None = None,
     camera_misalignment_deg: float | None = None,
     camera_exposure_s: float | None = None,
@@ -603,9 +613,11 @@ def make_rig(
         camera_rate_hz: camera frame rate; frames start ``camera_start_s`` after the IMU.
         world_image: world panorama (see :func:`load_world_image`); None = per seed
             (:func:`world_for_seed`; seed 0: :data:`DEFAULT_WORLD`).
-        camera_preset: ``"webcam"`` (realistic effects drawn per seed, see
-            :func:`camera_effects`) or ``"ideal"`` (none). The four arguments below override
-            single effects (None = the preset's).
+        camera_preset: ``"webcam"`` (default: realistic effects drawn per seed, see
+            :func:`camera_effects`) or ``"ideal"`` (none: frames at the stamps' true
+            orientation, identity ``R_body_cam``, no blur). The four arguments below override
+            single effects (None = the preset's). The preset never changes the IMU, VICON or
+            the frame stamps.
         camera_delay_s: the camera stamps frames late by this (s); true time offset = -delay.
         camera_misalignment_deg: angle of the fixed ``R_body_cam`` (random axis per seed).
         camera_exposure_s: exposure time (s) for the motion blur (0 = none).
@@ -805,12 +817,15 @@ def make_rig(
 
 
 def rig_paths(out_dir: str | os.PathLike[str], name: str = "1") -> dict[str, Path]:
-    """Files :func:`write_rig` writes: ``imu``, ``vicon``, ``cam`` -> path."""
+    """Files :func:`write_rig` writes: ``imu``, ``vicon``, ``cam``, ``cam_truth`` -> path
+    (``cam_truth`` is ``cam/cam<name>.truth.json``, the camera's true delay / misalignment /
+    exposure; the course loaders ignore it)."""
     d = Path(out_dir)
     return {
         "imu": d / "imu" / f"imuRaw{name}.p",
         "vicon": d / "vicon" / f"viconRot{name}.p",
         "cam": d / "cam" / f"cam{name}.p",
+        "cam_truth": d / "cam" / f"cam{name}.truth.json",
     }
 
 
@@ -836,13 +851,18 @@ def write_rig(
 
     ``imu/imuRaw<name>.p``: (7, N) float64 (unix time, six raw channels);
     ``vicon/viconRot<name>.p``: dict ``rots`` (3, 3, M) float64 with NaN dropouts, ``ts`` (1, M);
-    ``cam/cam<name>.p`` (only with a camera): dict ``cam`` (H, W, 3, K) uint8, ``ts`` (1, K).
+    ``cam/cam<name>.p`` (only with a camera): dict ``cam`` (H, W, 3, K) uint8, ``ts`` (1, K);
+    ``cam/cam<name>.truth.json`` (only with a camera): what the course file cannot hold, the
+    camera's truth (seed, world image, ``time_offset_s``, ``R_body_cam``, exposure, low-texture
+    windows in seconds from the first IMU sample, VICON clock offset); read it back with
+    :func:`read_camera_truth`.
     Pickle protocol 2 of plain numpy arrays and dicts. Refuses to overwrite any existing file
     unless ``force`` (checked for all files before anything is written).
     """
     paths = rig_paths(out_dir, name)
     if rig.camera is None:
         paths.pop("cam")
+        paths.pop("cam_truth")
     if not force:
         for p in paths.values():
             if p.exists():
@@ -866,4 +886,25 @@ def write_rig(
         )
         data = {"cam": cam, "ts": rig.camera.ts[None, :].astype(np.float64)}
         _write_bytes(paths["cam"], pickle.dumps(data, protocol=4), force)
+        truth = {
+            "seed": rig.seed,
+            "world_image": rig.world_image,
+            "imu_t0": float(rig.raw_imu.ts[0]),
+            "vicon_clock_offset_s": rig.vicon_clock_offset_s,
+            **rig.camera_effects.to_json(),
+        }
+        _write_bytes(paths["cam_truth"], (json.dumps(truth, indent=1) + "\n").encode(), force)
     return paths
+
+
+def read_camera_truth(path: str | os.PathLike[str]) -> tuple[CameraEffects, dict]:
+    """Read a ``cam<name>.truth.json`` written by :func:`write_rig`: the camera effects (with
+    ``time_offset_s`` / ``R_body_cam``) and the whole JSON dict. DataError if unreadable."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, ValueError) as err:
+        raise DataError(p, f"cannot read the camera truth: {err}") from err
+    if not isinstance(d, dict):
+        raise DataError(p, "camera truth is not a JSON object")
+    return CameraEffects.from_json(d), d

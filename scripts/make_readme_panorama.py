@@ -55,7 +55,9 @@ def main() -> None:
         if (OUT / name).exists() and not args.force:
             raise SystemExit(str(OutputExistsError(OUT / name)))
 
-    rig = make_rig(seed=0, progress=True)
+    # the README figures show the IMU estimates on the ideal camera (no delay, misalignment,
+    # blur or low-texture stretches), as they always have
+    rig = make_rig(seed=0, camera_preset="ideal", progress=True)
     cam = rig.camera
     samples, _ = calibrate(rig.raw_imu, rig.calibration)
     figures = {}

@@ -90,7 +90,7 @@ def test_overlap_error_ranks_like_vicon_on_the_synthetic_rig():
     from core.estimators import estimate
     from core.synthetic import make_rig
 
-    rig = make_rig(seed=0)
+    rig = make_rig(seed=0, camera_preset="ideal")  # frames at the stamps' body orientation
     cam = rig.camera
     samples, _ = calibrate(rig.raw_imu, rig.calibration)
     vq = Q.slerp(rig.vicon.ts, Q.from_matrix(rig.vicon.rots), cam.ts)

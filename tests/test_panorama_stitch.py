@@ -319,7 +319,7 @@ def test_vicon_rotations_on_the_embedded_rig_reach_40db(world):
     from core.panorama.pipeline import rotations_from_matrices
     from core.synthetic import make_rig
 
-    rig = make_rig(seed=0)
+    rig = make_rig(seed=0, camera_preset="ideal")  # no delay / misalignment / blur
     cam = rig.camera
     ori = rotations_from_matrices(cam.ts, rig.vicon.ts, rig.vicon.rots)
     assert ori.n_used > 0.95 * len(cam)

@@ -302,7 +302,8 @@ def test_low_texture_stretches_have_few_corners():
                    camera_preset="ideal", low_texture=True)
     windows = rig.camera_effects.low_texture
     assert sorted(w[2] for w in windows) == ["dark", "defocus"]
-    assert make_rig(4, duration_s=14.0, with_camera=False).camera_effects.low_texture == ()
+    assert make_rig(4, duration_s=14.0, with_camera=False,
+                    camera_preset="ideal").camera_effects.low_texture == ()
     t = rig.camera.ts - rig.raw_imu.ts[0]
     fast = cv2.FastFeatureDetector_create()
     corners = np.array([len(fast.detect(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)))
@@ -317,3 +318,89 @@ def test_low_texture_stretches_have_few_corners():
     lv = rig.camera_effects.levels(t)
     assert lv["gain"].min() < 0.25 and lv["defocus_px"].max() > 5.0
     assert np.all(lv["gain"][~inside] == 1.0) and np.all(lv["defocus_px"][~inside] == 0.0)
+
+
+def test_camera_presets(rig):
+    from core.synthetic import CAMERA_PRESETS
+
+    assert CAMERA_PRESETS == ("webcam", "ideal")
+    e = rig.camera_effects  # the default is the webcam
+    assert e.preset == "webcam"
+    assert 0.020 <= e.delay_s <= 0.060 and rig.camera_time_offset_s == -e.delay_s
+    assert 1.0 <= e.misalignment_deg <= 2.0 and 0.020 <= e.exposure_s <= 0.040
+    assert len(e.low_texture) == 2
+    ang = np.degrees(np.arccos(np.clip((np.trace(rig.R_body_cam) - 1) / 2, -1, 1)))
+    assert abs(ang - e.misalignment_deg) < 1e-9
+    ideal = make_rig(0, with_camera=False, camera_preset="ideal")
+    ie = ideal.camera_effects
+    assert (ie.delay_s, ie.misalignment_deg, ie.exposure_s, ie.low_texture) == (0, 0, 0, ())
+    np.testing.assert_array_equal(ideal.R_body_cam, np.eye(3))
+    # the preset touches the camera only
+    np.testing.assert_array_equal(ideal.raw_imu.counts, rig.raw_imu.counts)
+    np.testing.assert_array_equal(ideal.vicon.rots, rig.vicon.rots)
+    # one override keeps the other draws; seeds differ
+    one = make_rig(0, with_camera=False, camera_delay_s=0.1)
+    assert one.camera_effects.delay_s == 0.1 and one.camera_time_offset_s == -0.1
+    np.testing.assert_array_equal(one.R_body_cam, rig.R_body_cam)
+    assert one.camera_effects.low_texture == e.low_texture
+    assert make_rig(1, with_camera=False).camera_effects.delay_s != e.delay_s
+    for bad in (dict(camera_preset="phone"), dict(camera_delay_s=2.0),
+                dict(camera_misalignment_deg=-1.0), dict(camera_exposure_s=float("nan"))):
+        with pytest.raises(DataError):
+            make_rig(0, duration_s=5.0, with_camera=False, **bad)
+
+
+def test_world_image_per_seed():
+    from core.synthetic import DEFAULT_WORLD, world_for_seed
+
+    names = list_world_images()
+    assert len(names) >= 4
+    assert world_for_seed(0) == DEFAULT_WORLD == make_rig(0, with_camera=False).world_image
+    worlds = {world_for_seed(s) for s in range(len(names))}
+    assert len(worlds) >= 4 and worlds <= set(names)
+    assert make_rig(5, with_camera=False, world_image="lebombo_1k.jpg").world_image == \
+        "lebombo_1k.jpg"
+
+
+def test_webcam_rig_round_trip_and_camera_truth(tmp_path):
+    from core.synthetic import read_camera_truth
+
+    r = make_rig(6, duration_s=6.0, static_s=2.0, camera_rate_hz=4.0, camera_start_s=2.5)
+    paths = write_rig(r, tmp_path)
+    assert set(paths) == {"imu", "vicon", "cam", "cam_truth"}
+    back = load_camera(paths["cam"])
+    np.testing.assert_array_equal(back.frames, r.camera.frames)
+    effects, d = read_camera_truth(paths["cam_truth"])
+    assert effects == r.camera_effects
+    np.testing.assert_allclose(effects.R_body_cam, r.R_body_cam, atol=1e-12)
+    assert d["time_offset_s"] == r.camera_time_offset_s and d["world_image"] == r.world_image
+    assert [s.name for s in find_course_sets(tmp_path)] == ["1"]  # the JSON is ignored
+    # the camera trajectory (camera clock, camera -> world) is what the frames were made with
+    ct = r.camera_trajectory()
+    q = quat.slerp(ct.ts, ct.quat, back.ts)
+    np.testing.assert_allclose(quat.to_matrix(q), r.camera_rotations_at(back.ts), atol=2e-4)
+    (tmp_path / "bad.json").write_text("[1]")
+    with pytest.raises(DataError):
+        read_camera_truth(tmp_path / "bad.json")
+    with pytest.raises(DataError):
+        read_camera_truth(tmp_path / "missing.json")
+
+
+def test_synth_cli_camera_options(tmp_path, capsys):
+    from core.synthetic import read_camera_truth
+
+    out = tmp_path / "web"
+    assert main(["synth", "--out", str(out), "--duration", "4", "--static", "2", "--seed", "1",
+                 "--camera-delay", "0.03", "--camera-misalignment", "1.5", "--no-low-texture",
+                 "--world", "forest_slope_1k.jpg"]) == 0
+    assert "time offset -30.0 ms" in capsys.readouterr().out
+    effects, d = read_camera_truth(out / "cam" / "cam1.truth.json")
+    assert effects.delay_s == 0.03 and effects.misalignment_deg == 1.5
+    assert effects.low_texture == () and 0.02 <= effects.exposure_s <= 0.04
+    assert d["world_image"] == "forest_slope_1k.jpg"
+    assert main(["synth", "--out", str(tmp_path / "x"), "--duration", "4", "--static", "2",
+                 "--camera-preset", "ideal", "--quiet", "--force"]) == 0
+    assert read_camera_truth(tmp_path / "x" / "cam" / "cam1.truth.json")[0].preset == "ideal"
+    assert main(["synth", "--out", str(tmp_path / "y"), "--no-camera", "--duration", "4",
+                 "--static", "2", "--camera-delay", "3"]) == 2
+    assert "camera_delay_s" in capsys.readouterr().err

@@ -143,7 +143,8 @@ def _load(args: argparse.Namespace) -> tuple[Any, Any, str]:
         raise DataError("orientation", "give one of --imu, --vicon or --orientation "
                         "(or use --synthetic)")
     if args.use == "truth":
-        return cam, rig.truth, "synthetic truth"
+        # the camera's own truth (the webcam rig's frames are delayed and misaligned)
+        return cam, rig.camera_trajectory(), "synthetic truth"
     if args.use == "vicon":
         v = rig.vicon
         return cam, Trajectory(ts=v.ts, quat=Q.from_matrix(v.rots)), "synthetic VICON"
