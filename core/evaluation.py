@@ -8,7 +8,8 @@ seconds on the estimate's own clock.
   VICON times inside the overlap), removes one constant heading offset (a rotation about the
   world z axis fitted over the first ``align_seconds`` of the overlap) and reports roll / pitch /
   yaw MAE and RMSE and the mean geodesic error.
-* :func:`estimate_clock_offset` cross-correlates angular-rate magnitudes (reported, not applied).
+* :func:`estimate_clock_offset` (from :mod:`core.rates`, re-exported here) cross-correlates
+  angular-rate magnitudes (reported, not applied).
 * :func:`broad_errors` implements BROAD's official total / heading / inclination RMSE.
 * :func:`gravity_consistency` and :func:`smoothness` need no ground truth.
 """
@@ -27,6 +28,8 @@ import numpy as np
 from core import quaternion as Q
 from core.data import ImuSamples, Vicon
 from core.errors import DataError
+from core.rates import angular_rate_from_quat
+from core.rates import estimate_clock_offset as estimate_clock_offset
 
 AXES: tuple[str, ...] = ("roll", "pitch", "yaw")
 
@@ -207,91 +210,6 @@ def evaluate_vicon(
         t_end=float(m.ts[-1]),
         align_seconds=float(align_seconds),
     )
-
-
-def angular_rate_from_quat(ts: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Body-frame angular velocity (rad/s) between consecutive orientations.
-
-    Returns ``(t_mid (N-1,), omega (N-1, 3))`` with ``omega_k = rotvec(q_k^-1 o q_{k+1}) / dt_k``
-    at the midpoints ``t_mid``.
-    """
-    ts = np.asarray(ts, dtype=np.float64)
-    quat = np.asarray(quat, dtype=np.float64)
-    rel = Q.multiply(Q.conjugate(quat[:-1]), quat[1:])
-    dt = np.diff(ts)
-    omega = Q.to_rotvec(rel) / np.where(dt > 0, dt, np.nan)[:, None]
-    return 0.5 * (ts[:-1] + ts[1:]), omega
-
-
-def estimate_clock_offset(
-    ts: np.ndarray,
-    quat_or_gyro: np.ndarray,
-    vicon: Vicon,
-    *,
-    max_offset: float = 0.5,
-    rate_hz: float = 200.0,
-    span: int = 4,
-) -> float:
-    """Clock offset (seconds, VICON clock minus estimate clock) by cross-correlating rates.
-
-    The angular-rate magnitude of the IMU side (``quat_or_gyro`` is either the (N, 4) estimate
-    or the (N, 3) gyro in rad/s, both at ``ts``) and of VICON (central differences over
-    ``2 * span`` frames, :func:`core.calibration.vicon_body_rates`; the IMU side is smoothed
-    over the same time span) are resampled on a common ``rate_hz`` grid; the lag within
-    ``+-max_offset`` seconds that maximises their normalised correlation is returned (parabolic
-    sub-sample refinement). The result can be passed as ``clock_offset`` to
-    :func:`evaluate_vicon`; it is not applied by default.
-    """
-    ts = np.asarray(ts, dtype=np.float64)
-    x = np.asarray(quat_or_gyro, dtype=np.float64)
-    if x.shape[-1] == 4:
-        t_imu, w_imu = angular_rate_from_quat(ts, x)
-    elif x.shape[-1] == 3:
-        t_imu, w_imu = ts, x
-    else:
-        raise DataError("estimate", f"expected (N, 4) quaternions or (N, 3) rates, got {x.shape}")
-    from core.calibration import vicon_body_rates
-
-    t_vic, w_vic = vicon_body_rates(vicon, span=span)  # central differences, NaN frames skipped
-    m_vic = np.linalg.norm(w_vic, axis=1)
-    good = np.isfinite(m_vic)
-    t_vic, m_vic = t_vic[good], m_vic[good]
-    if t_vic.shape[0] < 3:
-        raise DataError(vicon.source, "too few valid VICON frames to estimate a clock offset")
-    # smooth the IMU side over the same time span as the VICON central difference
-    m_imu = np.linalg.norm(w_imu, axis=1)
-    win = 2.0 * span * float(np.median(np.diff(t_vic)))
-    k = 2 * int(round(0.5 * win / float(np.median(np.diff(t_imu))))) + 1  # odd: no shift
-    m_imu = np.convolve(m_imu, np.ones(k) / k, mode="same")
-    lo, hi = max(t_imu[0], t_vic[0]), min(t_imu[-1], t_vic[-1])
-    if hi - lo <= 2.0 * max_offset:
-        raise DataError(vicon.source, "IMU and VICON overlap too short to estimate a clock offset")
-    dt = 1.0 / rate_hz
-    grid = np.arange(lo, hi, dt)
-    a = np.interp(grid, t_imu, m_imu)
-    b = np.interp(grid, t_vic, m_vic)
-    a = a - a.mean()
-    b = b - b.mean()
-    max_lag = int(round(max_offset * rate_hz))
-    lags = np.arange(-max_lag, max_lag + 1)
-    n = grid.shape[0]
-    score = np.empty(lags.shape[0])
-    for i, lag in enumerate(lags):
-        # VICON at grid + lag*dt compared with the IMU at grid: b shifted by lag.
-        if lag >= 0:
-            aa, bb = a[: n - lag], b[lag:]
-        else:
-            aa, bb = a[-lag:], b[: n + lag]
-        den = np.sqrt(np.sum(aa * aa) * np.sum(bb * bb))
-        score[i] = np.sum(aa * bb) / den if den > 0 else -np.inf
-    k = int(np.argmax(score))
-    frac = 0.0
-    if 0 < k < lags.shape[0] - 1 and np.all(np.isfinite(score[k - 1 : k + 2])):
-        y0, y1, y2 = score[k - 1], score[k], score[k + 1]
-        den = y0 - 2.0 * y1 + y2
-        if den < 0:
-            frac = 0.5 * (y0 - y2) / den
-    return float((lags[k] + frac) * dt)
 
 
 # --------------------------------------------------------------------------------------------

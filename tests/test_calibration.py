@@ -18,7 +18,7 @@ from core.calibration import (
     default_calibration,
     detect_saturation,
     detect_static_period,
-    estimate_clock_offset,
+    estimate_clock_offset_from_counts,
     fit_calibration,
     fit_calibration_detailed,
     nominal_calibration,
@@ -240,7 +240,7 @@ def test_fit_without_static_start_uses_base_bias(scrambled_rigs):
 
 def test_clock_offset():
     rig = make_rig(12, with_camera=False, vicon_clock_offset_s=0.12)
-    off = estimate_clock_offset(rig.raw_imu, rig.vicon, rig.calibration)
+    off = estimate_clock_offset_from_counts(rig.raw_imu, rig.vicon, rig.calibration)
     assert abs(off - 0.12) < 0.01
 
 
@@ -298,7 +298,7 @@ def _integrate(ts, gyro, q0):
 
 def _motion_error_deg(raw, vicon, calib, seconds=4.0):
     samples, rep = calibrate(raw, calib)
-    off = estimate_clock_offset(raw, vicon, calib)
+    off = estimate_clock_offset_from_counts(raw, vicon, calib)
     k0 = max(rep.static_samples - 20, 0)
     k1 = int(np.searchsorted(raw.ts, raw.ts[k0] + seconds))
     ts = raw.ts[k0:k1]
