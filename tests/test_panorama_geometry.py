@@ -19,7 +19,7 @@ from core.panorama import (
     make_camera,
     make_projection,
 )
-from core.panorama.stitcher import Box
+from core.panorama.regions import Box
 
 
 def _R(roll_deg: float = 0.0, pitch_deg: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:

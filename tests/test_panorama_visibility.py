@@ -22,7 +22,7 @@ from core.panorama import (
     frame_orientations,
     stitch,
 )
-from core.panorama.stitcher import Box
+from core.panorama.regions import Box
 from core.panorama.visibility import OverwritePlan, plan_overwrites
 
 

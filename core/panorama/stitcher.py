@@ -28,7 +28,6 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -37,9 +36,8 @@ from core.errors import DataError
 
 from .camera import Camera, PinholeCamera
 from .projection import TWO_PI, Equirectangular, Projection
-
-if TYPE_CHECKING:
-    from .visibility import OverwritePlan
+from .regions import Box as Box
+from .regions import OverwritePlan
 
 BLENDS = ("last", "mean")
 EXPOSURES = ("none", "match")
@@ -61,16 +59,6 @@ _GRID_PAD = 3
 #: source pixel (a channel at 255). On the embedded rig's frames (5 % exposure jitter, 14 % of
 #: the world above 240) this lifts the PSNR from 38.5 to 45.2 dB (docs/panorama.md).
 SATURATED_WEIGHT = 1e-3
-
-
-@dataclass(frozen=True)
-class Box:
-    """A footprint box of panorama pixels: rows ``[r0, r1)``, columns ``[c0, c1)``."""
-
-    r0: int
-    r1: int
-    c0: int
-    c1: int
 
 
 @dataclass(frozen=True)
