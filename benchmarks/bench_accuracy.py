@@ -2,7 +2,7 @@
 
 Runs the given methods (default: ``integrate`` and ``pgd``) on the shared ECE276A sets 1-6
 (skipped with a message if absent) and on the synthetic rig, prints per-set MAE (degrees,
-ZYX, initial yaw aligned; see docs/evaluation.md) and the means, and checks the core issue's
+ZYX, initial yaw aligned; see docs/evaluation.md) and the means, and checks the accuracy
 targets on the course sets:
 
 * PGD mean roll and pitch MAE <= 1.5 deg each (default settings, the seed's cost);

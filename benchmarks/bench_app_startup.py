@@ -1,11 +1,11 @@
 """Start-up and memory of ``imu-panorama serve`` on the synthetic rig, seen from a browser.
 
-Launches headless Chromium first (its own start-up is not the app's), then starts the real CLI
-in a child process on a free port and opens the page in it
-(Debian's ``/usr/bin/chromium`` via Playwright) and times what the page shows: the printed URL,
-the controls, the dataset, the JIT warm-up ("compiled in"), the synthetic camera, then one Run
-of 200 iterations plus "Stitch all frames". Reports the server's resident and peak memory.
-Goals (issue 4): usable page including the JIT compile < 10 s; memory < 1.5 GB.
+Launches headless Chromium first (its own start-up is not the app's), then starts the real CLI in a
+child process on a free port and opens the page in it (Debian's ``/usr/bin/chromium`` via
+Playwright) and times what the page shows: the printed URL, the controls, the dataset, the JIT
+warm-up ("compiled in"), the synthetic camera, then one Run of 200 iterations plus "Stitch all
+frames". Reports the server's resident and peak memory. Goals (a usable first impression on a
+laptop): usable page including the JIT compile < 10 s; memory < 1.5 GB.
 
     PYTHONPATH=. python benchmarks/bench_app_startup.py
 """

@@ -1,6 +1,7 @@
 """imu-panorama estimation core: loading, calibration, orientation estimation, evaluation, panorama.
 
-Conventions used everywhere in this package (see ``docs/CONVENTIONS.md``):
+Conventions used everywhere in this package (see ``docs/ARCHITECTURE.md``; the type aliases
+that name them are in :mod:`core.hints`):
 
 * Quaternions are Hamilton, scalar first ``(w, x, y, z)``, unit norm, body -> world
   (``v_world = q v_body q^-1``); arrays are ``(N, 4)``, rotation matrices ``(N, 3, 3)``.

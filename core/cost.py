@@ -39,8 +39,8 @@ import numpy as np
 from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError
+from core.hints import Array
 
-Array = Any
 Soa = tuple[Array, Array, Array, Array]
 
 

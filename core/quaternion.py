@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-Array = Any  # numpy.ndarray or jax.Array
+from core.hints import Array, Quat
 
 #: Below this squared vector norm the series expansions of exp/log are used.
 _SMALL2 = 1e-12
@@ -41,7 +41,7 @@ def identity(shape: tuple[int, ...] = (), dtype: Any = np.float64) -> np.ndarray
     return q
 
 
-def normalize(q: Array) -> Array:
+def normalize(q: Array) -> Quat:
     """Project onto the unit sphere, ``q / |q|`` (the PGD projection)."""
     q = _as_array(q)
     xp = xp_of(q)
@@ -66,7 +66,7 @@ def multiply_wxyz(p: tuple[Array, Array, Array, Array],
     )
 
 
-def multiply(p: Array, q: Array) -> Array:
+def multiply(p: Quat, q: Quat) -> Quat:
     """Hamilton product ``p o q`` (broadcast over leading axes)."""
     p, q = _as_array(p), _as_array(q)
     xp = xp_of(p, q)
@@ -75,7 +75,7 @@ def multiply(p: Array, q: Array) -> Array:
     return xp.stack(prod, axis=-1)
 
 
-def conjugate(q: Array) -> Array:
+def conjugate(q: Quat) -> Quat:
     """Conjugate ``(w, -x, -y, -z)``; the inverse of a unit quaternion."""
     q = _as_array(q)
     xp = xp_of(q)
@@ -135,7 +135,7 @@ def log(q: Array) -> Array:
     return xp.concat([scalar[..., None], vec], axis=-1)
 
 
-def from_rotvec(phi: Array) -> Array:
+def from_rotvec(phi: Array) -> Quat:
     """Unit quaternion of the rotation vector ``phi`` (radians, ``(..., 3)``): exp((0, phi/2))."""
     phi = _as_array(phi)
     xp = xp_of(phi)
@@ -143,7 +143,7 @@ def from_rotvec(phi: Array) -> Array:
     return exp(xp.concat([zeros, 0.5 * phi], axis=-1))
 
 
-def to_rotvec(q: Array) -> Array:
+def to_rotvec(q: Quat) -> Array:
     """Rotation vector (radians, ``(..., 3)``) of a unit quaternion: ``2 * log(q).vec``.
 
     The sign of ``q`` is chosen with ``w >= 0`` so the angle is in ``[0, pi]``.
@@ -163,7 +163,7 @@ def cross(a: Array, b: Array) -> Array:
     return xp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def rotate(q: Array, v: Array) -> Array:
+def rotate(q: Quat, v: Array) -> Array:
     """Rotate vectors ``v`` (``(..., 3)``) by unit quaternions ``q``: ``q v q^-1``."""
     q, v = _as_array(q), _as_array(v)
     w, u = q[..., :1], q[..., 1:]
@@ -171,7 +171,7 @@ def rotate(q: Array, v: Array) -> Array:
     return v + w * t + cross(u, t)
 
 
-def to_matrix(q: Array) -> Array:
+def to_matrix(q: Quat) -> Array:
     """Rotation matrices ``(..., 3, 3)`` of unit quaternions (body -> world: ``v_w = R v_b``)."""
     q = _as_array(q)
     xp = xp_of(q)
@@ -229,7 +229,7 @@ def from_matrix(R: Array) -> np.ndarray:
     return q.reshape(*R.shape[:-2], 4)
 
 
-def to_euler_zyx(q: Array) -> np.ndarray:
+def to_euler_zyx(q: Quat) -> np.ndarray:
     """ZYX Euler angles ``(..., 3)`` as ``(roll, pitch, yaw)`` in radians (numpy).
 
     ``R = Rz(yaw) Ry(pitch) Rx(roll)``; pitch in ``[-pi/2, pi/2]``.
@@ -252,7 +252,7 @@ def from_euler_zyx(rpy: Array) -> np.ndarray:
     return multiply(qz, multiply(qy, qx))
 
 
-def angle_between(p: Array, q: Array) -> np.ndarray:
+def angle_between(p: Quat, q: Quat) -> np.ndarray:
     """Geodesic angle (radians, ``[0, pi]``) between unit quaternions ``p`` and ``q``."""
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)

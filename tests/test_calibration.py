@@ -100,7 +100,8 @@ def test_inverse_model_round_trip():
 def test_default_calibration_is_the_shipped_asset():
     c = default_calibration()
     assert sorted(c.acc_channels + c.gyro_channels) == list(range(6))
-    # fitted sensitivities are within 15 % of the datasheet (the issue: 3-10 % off)
+    # fitted sensitivities are within 15 % of the datasheet (the sensors' real sensitivities
+    # differ from the datasheet by 3-10 % per axis)
     assert all(0.85 < abs(s) / ACC_NOMINAL_SCALE < 1.15 for s in c.acc_scale)
     assert all(0.85 < abs(s) / GYRO_NOMINAL_SCALE < 1.15 for s in c.gyro_scale)
 

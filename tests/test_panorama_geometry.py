@@ -32,7 +32,7 @@ def _uniform_frame(cam, value: int = 200) -> np.ndarray:
 
 # --- camera ---------------------------------------------------------------------------------
 
-def test_pinhole_intrinsics_follow_the_issue_formulas():
+def test_pinhole_intrinsics_follow_the_field_of_view_formulas():
     c = PinholeCamera()
     assert (c.width, c.height) == (320, 240)
     assert c.fx == pytest.approx(160 / math.tan(math.radians(30)))

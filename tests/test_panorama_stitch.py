@@ -312,10 +312,10 @@ def test_exposure_matching_outputs_the_mean_exposure_not_the_first_frames(world)
 
 
 def test_vicon_rotations_on_the_embedded_rig_reach_40db(world):
-    """The quality figure of issue 3: the embedded rig stitched with its (noisy, gappy) VICON
-    rotations is >= 40 dB against the world image on noise-free frames, for both blends, and
-    on the rig's own noisy, exposure-varying frames with the mean blend and exposure matching
-    (the best setting there, far above the plain last blend)."""
+    """The panorama quality target (>= 40 dB PSNR): the embedded rig stitched with its (noisy,
+    gappy) VICON rotations is >= 40 dB against the world image on noise-free frames, for both
+    blends, and on the rig's own noisy, exposure-varying frames with the mean blend and exposure
+    matching (the best setting there, far above the plain last blend)."""
     from core.panorama.pipeline import rotations_from_matrices
     from core.synthetic import make_rig
 

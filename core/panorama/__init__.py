@@ -1,9 +1,9 @@
 """Panorama stitching: camera models, projections, incremental stitcher, overlap error, render.
 
-Conventions (issue 3): rotations ``R`` are body -> world ``(3, 3)``; quaternions ``(w, x, y, z)``.
-The camera looks along body +x, image right = body -y, image up = body +z. Panoramas use
-``column = W (0.5 - lon / 2pi)`` with ``lon = atan2(y, x)`` (world +x at the centre, +y left of
-centre, up at row 0). See ``docs/panorama.md``.
+Conventions (one set for every module here, see ``docs/panorama.md``): rotations ``R`` are body ->
+world ``(3, 3)``; quaternions ``(w, x, y, z)``. The camera looks along body +x, image right = body
+-y, image up = body +z. Panoramas use ``column = W (0.5 - lon / 2pi)`` with ``lon = atan2(y, x)``
+(world +x at the centre, +y left of centre, up at row 0). See ``docs/panorama.md``.
 """
 
 from .camera import AngularCamera, CameraModel, PinholeCamera, make_camera

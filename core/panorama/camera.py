@@ -1,9 +1,10 @@
 """Camera models: pixel (column u, row v) <-> ray direction in the body frame.
 
-Fixed conventions (issue 3): the camera looks along body +x; image right is body -y, image up is
-body +z. Pixel ``(u, v)`` is column ``u`` (0 at the left), row ``v`` (0 at the top); integer
-coordinates are pixel centres. A body ray ``d`` maps to the world by ``d_w = R d`` with ``R``
-the body -> world rotation at the frame's timestamp.
+Fixed conventions (shared with the stitcher, the renderer and the app): the camera looks along body
++x (the rig's forward axis, see docs/panorama.md); image right is body -y, image up is body +z.
+Pixel ``(u, v)`` is column ``u`` (0 at the left), row ``v`` (0 at the top); integer coordinates are
+pixel centres. A body ray ``d`` maps to the world by ``d_w = R d`` with ``R`` the body -> world
+rotation at the frame's timestamp.
 
 - :class:`PinholeCamera` (default): ``fx = (W/2) / tan(hfov/2)``, ``fy = (H/2) / tan(vfov/2)``,
   ``cx = (W-1)/2``, ``cy = (H-1)/2`` and ``d = normalise([1, -(u-cx)/fx, -(v-cy)/fy])``.

@@ -1,9 +1,10 @@
 """Panorama projections: world direction <-> panorama pixel.
 
-Both projections share the longitude convention of issue 3: ``lon = atan2(y, x)`` of the world
-direction and ``column = W (0.5 - lon / 2pi)``. World +x is the centre column, world +y (left)
-lies left of centre, up is row 0: the panorama as seen from inside the sphere, not mirrored.
-Continuous pixel coordinates place pixel ``i`` on ``[i, i+1)``, its centre at ``i + 0.5``.
+Both projections share one longitude convention, so a panorama reads the same in either: ``lon =
+atan2(y, x)`` of the world direction and ``column = W (0.5 - lon / 2pi)``. World +x is the centre
+column, world +y (left) lies left of centre, up is row 0: the panorama as seen from inside the
+sphere, not mirrored. Continuous pixel coordinates place pixel ``i`` on ``[i, i+1)``, its centre at
+``i + 0.5``.
 
 - :class:`Equirectangular`: ``lat = asin(z)``, ``row = H (0.5 - lat / pi)``.
 - :class:`Cylindrical`: ``row = H (0.5 - tan(lat) / (2 tan(max_lat)))``; latitudes beyond
