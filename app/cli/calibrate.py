@@ -16,6 +16,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
 
 
@@ -24,7 +25,7 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     p = subparsers.add_parser(
         name, help=help_text,
         description=help_text + ". Pass --imu/--vicon pairs (in order) or --data DIR.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--imu", type=Path, action="append", default=[],
                    help="IMU file (repeat; paired with --vicon in order)")

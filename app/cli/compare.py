@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
 
 HEADING_NOTE = ("BROAD: 6-D estimators (gyro + accelerometer) have no heading reference, so "
@@ -62,7 +63,7 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     """Register the ``compare`` subcommand."""
     p = subparsers.add_parser(
         name, help=help_text, description=help_text + ". " + HEADING_NOTE,
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     p.add_argument("--data", type=Path, action="append", required=True,
                    help="data folder (course layout or BROAD .mat trials); repeatable")

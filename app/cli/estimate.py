@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
 
 HEADING_NOTE = (
@@ -32,7 +33,7 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     from core.estimators import ESTIMATORS
 
     p = subparsers.add_parser(
-        name, help=help_text,
+        name, help=help_text, formatter_class=DefaultsHelpFormatter,
         description=help_text + ". BROAD .mat trials are recognised by content (their opt_quat "
         "is the reference). Outputs are never overwritten without --force.",
     )
@@ -40,10 +41,10 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     src.add_argument("--imu", type=Path, help="IMU file: course .p / .npz, or a BROAD .mat")
     src.add_argument("--synthetic", action="store_true",
                      help="use the embedded synthetic rig (with its VICON) instead of a file")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig")
     p.add_argument("--vicon", type=Path, help="VICON file to score against")
     p.add_argument("--method", default="smoother", choices=sorted(ESTIMATORS),
-                   help="estimator (default smoother: the project's most accurate; pgd is the "
+                   help="estimator (default: smoother, the project's most accurate; pgd is the "
                    "seed's cost with equal weights, solved by projected gradient descent); "
                    + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,

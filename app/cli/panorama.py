@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
 
 
@@ -24,7 +25,7 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     """Register the ``panorama`` subcommand."""
     p = subparsers.add_parser(
         name, help=help_text, description=help_text + ".",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     cam = p.add_mutually_exclusive_group(required=True)
     cam.add_argument("--cam", type=Path, help="camera file (course .p / .npz: cam, ts)")
@@ -39,26 +40,32 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     p.add_argument("--use", choices=("estimate", "vicon", "truth"), default="estimate",
                    help="with --synthetic and no orientation file: which orientation to use")
     p.add_argument("--method", default="smoother",
-                   help="estimator for --imu / --synthetic (default smoother; pgd = the seed's)")
-    p.add_argument("--iters", type=int, default=None, help="estimator iterations")
-    p.add_argument("--lr", type=float, default=None, help="estimator learning rate")
-    p.add_argument("--tol", type=float, default=None, help="estimator tolerance (0 = all)")
+                   help="estimator for --imu / --synthetic (see `imu-panorama estimate --help`)")
+    p.add_argument("--iters", type=int, default=None,
+                   help="estimator iterations (default: the method's own)")
+    p.add_argument("--lr", type=float, default=None,
+                   help="estimator learning rate (default: the method's own)")
+    p.add_argument("--tol", type=float, default=None,
+                   help="estimator tolerance, 0 = all iterations (default: the method's own)")
     p.add_argument("--calib", type=Path, help="calibration JSON for --imu (default: shipped)")
     p.add_argument("--time-offset", type=float, default=0.0,
                    help="trajectory clock minus camera clock, seconds")
     p.add_argument("--out", type=Path, required=True, help="output PNG")
-    p.add_argument("--projection", choices=("spherical", "cylindrical"), default="spherical")
+    p.add_argument("--projection", choices=("spherical", "cylindrical"), default="spherical",
+                   help="panorama projection (spherical = equirectangular)")
     p.add_argument("--width", type=int, default=1920, help="panorama width in pixels")
     p.add_argument("--height", type=int, default=0,
                    help="panorama height (0 = W/2 spherical, square pixels cylindrical)")
     p.add_argument("--max-lat", type=float, default=60.0,
                    help="cylindrical vertical extent, degrees above/below the horizon")
-    p.add_argument("--blend", choices=("last", "mean"), default="last")
+    p.add_argument("--blend", choices=("last", "mean"), default="last",
+                   help="where frames overlap: the last frame wins, or their weighted mean")
     p.add_argument("--exposure", choices=("none", "match"), default="none",
                    help="match each frame's exposure (gain) to the panorama over the overlap; "
                    "output at the frames' mean exposure (with --blend mean: clipped pixels "
                    "yield to unclipped views; best quality, ~3x slower)")
-    p.add_argument("--camera-model", choices=("pinhole", "angular"), default="pinhole")
+    p.add_argument("--camera-model", choices=("pinhole", "angular"), default="pinhole",
+                   help="frame camera model (angular: the seed's linear pixel -> angle model)")
     p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view, deg")
     p.add_argument("--vfov", type=float, default=45.0, help="vertical field of view, deg")
     p.add_argument("--no-overlap", action="store_true",

@@ -8,15 +8,18 @@ from __future__ import annotations
 
 import argparse
 
+from app.cli.help_format import DefaultsHelpFormatter
+
 
 def add_parser(subparsers: argparse._SubParsersAction, name: str, help_text: str
                ) -> argparse.ArgumentParser:
-    p = subparsers.add_parser(name, help=help_text, description=help_text + ".")
+    p = subparsers.add_parser(name, help=help_text, description=help_text + ".",
+                              formatter_class=DefaultsHelpFormatter)
     p.add_argument("--port", type=int, default=8080,
-                   help="preferred port (default 8080; the next free one is used if taken)")
+                   help="preferred port; the next free one is used if it is taken")
     p.add_argument("--host", default="127.0.0.1",
-                   help="interface to bind (default 127.0.0.1, this machine only; "
-                        "0.0.0.0 exposes the app, and its upload button, to the network)")
+                   help="interface to bind: 127.0.0.1 is this machine only; 0.0.0.0 exposes "
+                        "the app, and its upload button, to the network")
     p.add_argument("--data", metavar="DIR", default=None,
                    help="folder in the course layout (imu/imuRawN.p, vicon/viconRotN.p, "
                         "cam/camN.p); default: the synthetic rig")

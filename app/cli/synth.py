@@ -12,13 +12,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import OutputExistsError
 
 
 def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentParser:
     """Register the ``synth`` subcommand."""
     p = subparsers.add_parser(name, help=help_text, description=help_text + ".",
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                              formatter_class=DefaultsHelpFormatter)
     p.add_argument("--out", type=Path, required=True, help="output folder (course layout)")
     p.add_argument("--name", default="1", help="set number/name in the file names")
     p.add_argument("--seed", type=int, default=0, help="random seed")
