@@ -222,6 +222,12 @@ def _read_container(path: str | os.PathLike[str], what: str) -> Any:
                         f"{_short(err)})") from None
 
 
+def _plain(value: Any) -> Any:
+    """A numpy scalar as the Python number it holds, for messages (numpy 2 reprs a scalar as
+    ``np.float64(1.5)``); anything else unchanged."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def _short(err: BaseException, limit: int = 160) -> str:
     text = " ".join(str(err).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
@@ -236,7 +242,8 @@ def _keys(source: str, obj: Mapping[Any, Any], required: Iterable[str], what: st
     missing = [k for k in required if k not in obj]
     expected = " and ".join(repr(k) for k in required)
     if unknown:
-        names = ", ".join(repr(k) for k in unknown[:5]) + (" ..." if len(unknown) > 5 else "")
+        names = ", ".join(repr(_plain(k)) for k in unknown[:5])
+        names += " ..." if len(unknown) > 5 else ""
         raise DataError(source, f"unknown key(s) {names} in the {what} dict (expected {expected})")
     if missing:
         raise DataError(source, f"missing key(s) {', '.join(map(repr, missing))} in the {what} "
@@ -290,8 +297,9 @@ def _strictly_increasing(source: str, name: str, ts: np.ndarray,
         i = int(bad[0])
         a, b = (i, i + 1) if index is None else (int(index[i]), int(index[i + 1]))
         kind = "duplicate" if ts[i + 1] == ts[i] else "decreasing"
-        raise DataError(source, f"{name} not strictly increasing: sample {b} ({ts[i + 1]!r}) "
-                        f"after sample {a} ({ts[i]!r}) ({kind} timestamp)")
+        raise DataError(source, f"{name} not strictly increasing: sample {b} "
+                        f"({_plain(ts[i + 1])!r}) after sample {a} ({_plain(ts[i])!r}) "
+                        f"({kind} timestamp)")
 
 
 def _first_nonfinite_row(arr: np.ndarray) -> int | None:
@@ -549,7 +557,9 @@ def load_broad(path: str | os.PathLike[str]) -> BroadTrial:
     rate_arr = _numeric(source, "sampling_rate", mat["sampling_rate"])
     rate = float(rate_arr.ravel()[0]) if rate_arr.size == 1 else float("nan")
     if not (np.isfinite(rate) and rate > 0):
-        shown = _short(ValueError(repr(rate_arr)), 60)
+        values = [_plain(v) for v in rate_arr.ravel()[:4]]
+        shown = ", ".join(map(repr, values)) + (", ..." if rate_arr.size > 4 else "")
+        shown = _short(ValueError(f"[{shown}]"), 60)
         raise DataError(source, f"sampling_rate must be one positive number, got {shown}")
     gyro = np.asarray(gyr, dtype=np.float64)
     acc_g = np.asarray(acc, dtype=np.float64) / BROAD_GRAVITY
