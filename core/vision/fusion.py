@@ -4,9 +4,12 @@
 ``R_n`` at the frame's IMU time ``t_n + time_offset``. Factors (residuals whitened by their
 standard deviations; right perturbation ``R_n <- R_n Exp(d_n)``, body frame):
 
-* IMU between consecutive nodes: ``r = Log(M^T R_n^T R_{n+1})`` with ``M`` the IMU-only
-  estimate's relative rotation over the gap ``tau`` (the gyro integrates well locally),
-  std ``sqrt(imu_rw^2 tau + (imu_bias_std tau)^2)`` per axis;
+* IMU between consecutive nodes: ``r = Log((M Exp(-tau b))^T R_n^T R_{n+1})`` with ``M`` the
+  IMU-only estimate's relative rotation over the gap ``tau`` (the gyro integrates well
+  locally) and ``b`` a gyro-bias correction (rad/s, body frame, piecewise linear in time
+  with knots every ``bias_knot_s``, prior ``bias_prior``, random walk ``bias_walk``):
+  without it the IMU-only estimate's heading drift leaks into the fused rotations wherever
+  vision is weak; std ``sqrt(imu_rw^2 tau + (imu_bias_std tau)^2)`` per axis;
 * vision pairs: the same form with ``M = R_bc R_ij^T R_bc^T`` (the camera pair rotation
   expressed in the body frame), std ``sqrt(2 (residual / sqrt(inliers))^2 + floor^2)``, and a
   Cauchy robust loss (IRLS weights, scale ``cauchy_k`` standard deviations), so a wrong pair
@@ -49,7 +52,14 @@ class FusionParams:
 
     Attributes:
         imu_rw: gyro angle random walk of the IMU factors, rad/sqrt(s). Default 0.003.
-        imu_bias_std: residual gyro-bias uncertainty of the IMU factors, rad/s. Default 0.004.
+        imu_bias_std: residual gyro-bias uncertainty of the IMU factors (beyond the
+            estimated correction), rad/s. Default 0.001.
+        bias_knot_s: the gyro-bias correction of the IMU-only estimate is estimated as a
+            piecewise-linear function of time with knots this far apart, seconds. Default 2.
+        bias_prior: prior std of the bias correction, rad/s. Default 0.02 (the IMU-only
+            heading has no reference, so its yaw-rate bias can be off by ~1 deg/s).
+        bias_walk: random walk of the bias correction between knots, rad/s/sqrt(s).
+            Default 0.003.
         vision_floor_deg: smallest standard deviation of a vision pair, degrees. Default 0.01.
         tilt_std_deg: std of the per-frame tilt prior, degrees. Default 0.5.
         cauchy_k: Cauchy scale of the vision factors, in standard deviations. Default 3.
@@ -58,7 +68,10 @@ class FusionParams:
     """
 
     imu_rw: float = 0.003
-    imu_bias_std: float = 0.004
+    imu_bias_std: float = 0.001
+    bias_knot_s: float = 2.0
+    bias_prior: float = 0.02
+    bias_walk: float = 0.003
     vision_floor_deg: float = 0.01
     tilt_std_deg: float = 0.5
     cauchy_k: float = 3.0
@@ -75,12 +88,17 @@ class FusionResult:
         pair_residual_deg: (P,) angle of each vision factor's residual at the solution.
         pair_weight: (P,) final robust weight of each vision factor (0..1).
         iterations: Gauss-Newton iterations done.
+        bias_knots_t: (S,) knot times of the gyro-bias correction, seconds.
+        bias: (S, 3) the estimated correction at the knots, rad/s, body frame (subtracted
+            from the IMU-only estimate's rates).
     """
 
     R: np.ndarray
     pair_residual_deg: np.ndarray
     pair_weight: np.ndarray
     iterations: int
+    bias_knots_t: np.ndarray | None = None
+    bias: np.ndarray | None = None
 
 
 def _hat(v: np.ndarray) -> np.ndarray:
@@ -115,18 +133,27 @@ class _Normal:
         self.cols.append(np.broadcast_to(c, B.shape).ravel())
         self.vals.append(B.ravel())
 
+    def factor(self, terms: list[tuple[np.ndarray, np.ndarray]], r: np.ndarray,
+               w: np.ndarray) -> None:
+        """Residual ``r`` (F, 3) with information ``w`` (F,) and Jacobian blocks ``terms``:
+        ``(block index (F,), J (F, 3, 3))`` per unknown it touches."""
+        wc = w[:, None, None]
+        wr = w[:, None] * r
+        for a, (ia, Ja) in enumerate(terms):
+            JaT = np.swapaxes(Ja, 1, 2)
+            np.add.at(self.g, ia, np.einsum("fij,fj->fi", JaT, wr))
+            for b, (ib, Jb) in enumerate(terms):
+                if b < a:
+                    continue
+                B = JaT @ (wc * Jb)
+                self.block(ia, ib, B)
+                if b != a:
+                    self.block(ib, ia, np.swapaxes(B, 1, 2))
+
     def binary(self, i: np.ndarray, j: np.ndarray, Ji: np.ndarray, Jj: np.ndarray,
                r: np.ndarray, w: np.ndarray) -> None:
         """Residual ``r`` (F, 3) with Jacobians ``Ji``, ``Jj`` (F, 3, 3), information ``w``."""
-        wc = w[:, None, None]
-        JiT, JjT = np.swapaxes(Ji, 1, 2), np.swapaxes(Jj, 1, 2)
-        self.block(i, i, JiT @ (wc * Ji))
-        self.block(j, j, JjT @ (wc * Jj))
-        Hij = JiT @ (wc * Jj)
-        self.block(i, j, Hij)
-        self.block(j, i, np.swapaxes(Hij, 1, 2))
-        np.add.at(self.g, i, np.einsum("fji,fj->fi", Ji, w[:, None] * r))
-        np.add.at(self.g, j, np.einsum("fji,fj->fi", Jj, w[:, None] * r))
+        self.factor([(i, Ji), (j, Jj)], r, w)
 
     def unary(self, i: np.ndarray, J: np.ndarray, r: np.ndarray, w: np.ndarray) -> None:
         JT = np.swapaxes(J, 1, 2)
@@ -134,6 +161,7 @@ class _Normal:
         np.add.at(self.g, i, np.einsum("fji,fj->fi", J, w[:, None] * r))
 
     def solve(self) -> np.ndarray:
+        """The Gauss-Newton step ``(K, 3)`` (all blocks)."""
         n = 3 * self.K
         H = sp.coo_matrix((np.concatenate(self.vals),
                            (np.concatenate(self.rows), np.concatenate(self.cols))),
@@ -177,6 +205,18 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     M_imu = np.swapaxes(R_imu[ii], 1, 2) @ R_imu[jj]
     tau = np.maximum(np.diff(node_ts), 1e-4)
     w_imu = 1.0 / (p.imu_rw**2 * tau + (p.imu_bias_std * tau) ** 2)
+    # gyro-bias correction: piecewise linear in time, knots every bias_knot_s (blocks K..K+S-1)
+    span = float(node_ts[-1] - node_ts[0]) if K > 1 else 0.0
+    S = max(2, int(np.ceil(span / p.bias_knot_s)) + 1)
+    knots = node_ts[0] + np.arange(S) * p.bias_knot_s
+    tm = 0.5 * (node_ts[ii] + node_ts[jj]) if K > 1 else np.zeros(0)
+    seg = np.clip(np.floor((tm - node_ts[0]) / p.bias_knot_s).astype(np.int64), 0, S - 2)
+    u = np.clip((tm - knots[seg]) / p.bias_knot_s, 0.0, 1.0)
+    bias = np.zeros((S, 3))
+    eye = np.eye(3)
+    Jb0 = (tau * (1.0 - u))[:, None, None] * eye
+    Jb1 = (tau * u)[:, None, None] * eye
+    w_walk = 1.0 / (p.bias_walk**2 * p.bias_knot_s)
     # vision factors
     pr = [x for x in pairs if node_of_frame[x.i] >= 0 and node_of_frame[x.j] >= 0]
     vi = np.array([node_of_frame[x.i] for x in pr], dtype=np.int64)
@@ -199,10 +239,18 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     it = 0
     while it < p.iterations:
         it += 1
-        ne = _Normal(K)
+        ne = _Normal(K + S)
         if K > 1:
-            r, Ji, Jj = _between(R, ii, jj, M_imu)
-            ne.binary(ii, jj, Ji, Jj, r, w_imu)
+            b_mid = (1.0 - u)[:, None] * bias[seg] + u[:, None] * bias[seg + 1]
+            M_corr = M_imu @ _exp(-tau[:, None] * b_mid)  # rates minus the bias correction
+            r, Ji, Jj = _between(R, ii, jj, M_corr)
+            ne.factor([(ii, Ji), (jj, Jj), (K + seg, Jb0), (K + seg + 1, Jb1)], r, w_imu)
+        # bias correction: prior and random walk between knots
+        kb = K + np.arange(S)
+        ne.unary(kb, np.broadcast_to(eye, (S, 3, 3)), bias, np.full(S, 1.0 / p.bias_prior**2))
+        ne.binary(kb[:-1], kb[1:], np.broadcast_to(-eye, (S - 1, 3, 3)),
+                  np.broadcast_to(eye, (S - 1, 3, 3)), bias[1:] - bias[:-1],
+                  np.full(S - 1, w_walk))
         if vi.size:
             r, Ji, Jj = _between(R, vi, vj, M_vis)
             z2 = w_vis0 * np.sum(r * r, -1)
@@ -213,9 +261,11 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
         ne.unary(np.arange(K), _hat(up), up - g_up, w_tilt)
         # heading gauge on node 0 (rank-1: only the rotation about the vertical)
         ne.block(np.array([0]), np.array([0]), (np.outer(u0, u0) / 1e-8)[None])
-        d = ne.solve()
-        if not np.all(np.isfinite(d)):
+        dx = ne.solve()
+        if not np.all(np.isfinite(dx)):
             break
+        d = dx[:K]
+        bias = bias + dx[K:]
         R = R @ _exp(d)
         if np.degrees(np.abs(d).max()) < p.tol_deg:
             break
@@ -224,7 +274,8 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
         resid = np.degrees(np.linalg.norm(r, axis=1))
     else:
         resid = np.zeros(0)
-    return FusionResult(R=R, pair_residual_deg=resid, pair_weight=robust, iterations=it)
+    return FusionResult(R=R, pair_residual_deg=resid, pair_weight=robust, iterations=it,
+                        bias_knots_t=knots, bias=bias)
 
 
 def correct_samples(imu_ts: np.ndarray, imu_quat: np.ndarray, node_ts: np.ndarray,
