@@ -1,7 +1,7 @@
 """Which frame pairs to match, guided by the current orientation estimate.
 
 * **Sequential pairs**: each usable frame with the usable frames ``steps`` positions later
-  (default 1, 2 and 5), if their predicted optical axes are within ``max_axis_angle_deg``.
+  (default 1, 4 and 12), if their predicted optical axes are within ``max_axis_angle_deg``.
 * **Loop closures**: pairs far apart in time (``>= min_loop_gap_s``) whose predicted optical
   axes are close (the rig looks at the same place again). Candidates come from a KD-tree on
   the unit optical axes (``k`` nearest within a chord radius: O(K log K), never all pairs),
@@ -24,7 +24,8 @@ class PairParams:
     """Pair selection settings.
 
     Attributes:
-        steps: sequential index offsets. Default (1, 2, 5).
+        steps: sequential index offsets. Default (1, 4, 12) (longer spans tie the chain
+            together: less drift than (1, 2, 5) on the webcam rig, see docs/vision.md).
         max_axis_angle_deg: a pair needs optical axes closer than this (predicted overlap),
             degrees; as a fraction of the camera's smaller field of view when
             ``axis_angle_fov_fraction`` is set. Default None -> fraction used.
@@ -36,7 +37,7 @@ class PairParams:
         knn: neighbours queried per frame in the KD-tree. Default 48.
     """
 
-    steps: tuple[int, ...] = (1, 2, 5)
+    steps: tuple[int, ...] = (1, 4, 12)
     max_axis_angle_deg: float | None = None
     axis_angle_fov_fraction: float = 0.6
     min_loop_gap_s: float = 3.0

@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -201,183 +201,211 @@ def refine_with_camera(samples: ImuSamples, q0: np.ndarray, imu_quat: np.ndarray
         :class:`CameraRefinement`. Never raises for bad camera content (skipped, with the
         reason); raises :class:`DataError` for malformed arrays.
     """
-    t_start = time.perf_counter()
-    p = params or RefineParams()
-    cam = camera_model if camera_model is not None else PinholeCamera()
-    q_imu = _check_inputs(samples, imu_quat, camera)
-    imu_ts = np.asarray(samples.ts, dtype=np.float64)
-    cam_ts = np.asarray(camera.ts, dtype=np.float64)
-    K = cam_ts.shape[0]
-    stages: dict[str, float] = {}
+    run = _Run(samples, q0, imu_quat, camera, camera_model, params or RefineParams(),
+               progress)
+    why = run.precheck()
+    if why:
+        return run.skipped(why)
+    for stage in (run.features, run.sequential_pairs, run.calibration, run.fusion):
+        why = run.timed(stage)
+        if why:
+            return run.skipped(why)
+    run.timed(run.smoother)
+    return run.finish()
 
-    def report(stage: str, frac: float) -> None:
-        if progress is not None:
-            progress(stage, float(frac))
 
-    def result(accepted: bool, reason: str, q: np.ndarray, offset: float = 0.0,
-               R_bc: np.ndarray | None = None, used: int = 0,
-               pairs: list[PairRotation] | None = None, n_loops: int = 0,
-               guard: dict | None = None, refined: np.ndarray | None = None
-               ) -> CameraRefinement:
-        R_bc = np.eye(3) if R_bc is None else R_bc
-        pairs = pairs or []
+class _Run:
+    """State of one refinement, stage by stage (each stage returns '' or a skip reason)."""
+
+    def __init__(self, samples: ImuSamples, q0: np.ndarray, imu_quat: np.ndarray,
+                 camera: Camera, camera_model, p: RefineParams,
+                 progress: Callable[[str, float], None] | None) -> None:
+        self.t_start = time.perf_counter()
+        self.samples, self.q0, self.camera, self.p = samples, q0, camera, p
+        self.cam = camera_model if camera_model is not None else PinholeCamera()
+        self.q_imu = _check_inputs(samples, imu_quat, camera)
+        self.imu_ts = np.asarray(samples.ts, dtype=np.float64)
+        self.cam_ts = np.asarray(camera.ts, dtype=np.float64)
+        self.K = self.cam_ts.shape[0]
+        self.progress = progress
+        self.stages: dict[str, float] = {}
+        self.offset, self.R_bc, self.notes = 0.0, np.eye(3), []
+        self.used = 0
+        self.seq: list[PairRotation] = []
+        self.kept: list[PairRotation] = []
+        self.n_loops = 0
+        self.q_ref: np.ndarray | None = None
+
+    # ---- bookkeeping
+    def report(self, stage: str, frac: float) -> None:
+        if self.progress is not None:
+            self.progress(stage, float(frac))
+
+    def timed(self, stage: Callable[[], str]) -> str:
+        name = stage.__name__.replace("sequential_", "")
+        t0 = time.perf_counter()
+        self.report(name, 0.0)
+        why = stage()
+        self.stages[name] = time.perf_counter() - t0
+        self.report(name, 1.0)
+        return why
+
+    def result(self, accepted: bool, reason: str, q: np.ndarray,
+               guard: dict | None = None) -> CameraRefinement:
+        pairs = self.kept or self.seq
         return CameraRefinement(
-            quat=q, accepted=accepted, reason=reason, time_offset_s=float(offset),
-            R_body_cam=R_bc, camera_rotation_deg=_rotation_angle_deg(R_bc),
-            frames_used=int(used), frames_skipped=int(K - used), pairs=len(pairs),
-            loop_closures=int(n_loops),
+            quat=q, accepted=accepted, reason=reason, time_offset_s=float(self.offset),
+            R_body_cam=self.R_bc, camera_rotation_deg=_rotation_angle_deg(self.R_bc),
+            frames_used=int(self.used), frames_skipped=int(self.K - self.used),
+            pairs=len(pairs), loop_closures=int(self.n_loops),
             inliers_median=_median([x.inliers for x in pairs]),
             residual_median_deg=_median([x.residual_deg for x in pairs]),
-            refine_seconds=time.perf_counter() - t_start, stage_seconds=dict(stages),
-            guard=guard or {}, refined_quat=refined)
+            refine_seconds=time.perf_counter() - self.t_start, stage_seconds=dict(self.stages),
+            guard=guard or {}, refined_quat=self.q_ref)
 
-    def skipped(why: str, **kw) -> CameraRefinement:
-        return result(False, f"refinement skipped: {why}", q_imu, **kw)
+    def skipped(self, why: str) -> CameraRefinement:
+        return self.result(False, f"refinement skipped: {why}", self.q_imu)
 
-    # ---- cheap checks on the camera content
-    if K < 3:
-        return skipped(f"the camera has {K} frame{'s' if K != 1 else ''} (need at least 3)")
-    if camera.frames.shape[1:3] != (cam.height, cam.width):
-        return skipped(f"frames are {camera.frames.shape[2]}x{camera.frames.shape[1]}, the "
-                       f"camera model is {cam.width}x{cam.height}")
-    if np.any(np.diff(cam_ts) <= 0):
-        return skipped("frame time stamps are not strictly increasing")
-    lim = float(p.max_time_offset_s) if p.estimate_time_offset else 0.0
-    near = (cam_ts + lim >= imu_ts[0]) & (cam_ts - lim <= imu_ts[-1])
-    if int(near.sum()) < max(3, p.min_frames):
-        return skipped(f"camera times [{cam_ts[0]:.3f}, {cam_ts[-1]:.3f}] s do not overlap the "
-                       f"IMU [{imu_ts[0]:.3f}, {imu_ts[-1]:.3f}] s ({int(near.sum())} frames "
-                       "inside)")
+    # ---- stages
+    def precheck(self) -> str:
+        """Cheap checks on the camera content."""
+        K, cam, ts, its = self.K, self.cam, self.cam_ts, self.imu_ts
+        if K < 3:
+            return f"the camera has {K} frame{'s' if K != 1 else ''} (need at least 3)"
+        if self.camera.frames.shape[1:3] != (cam.height, cam.width):
+            return (f"frames are {self.camera.frames.shape[2]}x{self.camera.frames.shape[1]}, "
+                    f"the camera model is {cam.width}x{cam.height}")
+        if np.any(np.diff(ts) <= 0):
+            return "frame time stamps are not strictly increasing"
+        lim = float(self.p.max_time_offset_s) if self.p.estimate_time_offset else 0.0
+        self.near = (ts + lim >= its[0]) & (ts - lim <= its[-1])
+        n = int(self.near.sum())
+        if n < max(3, self.p.min_frames):
+            return (f"camera times [{ts[0]:.3f}, {ts[-1]:.3f}] s do not overlap the IMU "
+                    f"[{its[0]:.3f}, {its[-1]:.3f}] s ({n} frames inside)")
+        return ""
 
-    # ---- features
-    t0 = time.perf_counter()
-    report("features", 0.0)
-    fs = detect_features(camera.frames, cam_ts, p.features,
-                         progress=lambda f: report("features", f))
-    usable = fs.usable & near
-    stages["features"] = time.perf_counter() - t0
-    report("features", 1.0)
-    if int(usable.sum()) < p.min_frames:
+    def features(self) -> str:
+        p = self.p
+        self.fs = detect_features(self.camera.frames, self.cam_ts, p.features,
+                                  progress=lambda f: self.report("features", f))
+        self.usable = self.fs.usable & self.near
+        self.used = int(self.usable.sum())
+        if self.used >= p.min_frames:
+            return ""
         kinds: dict[str, int] = {}
-        for r in fs.reasons:
+        for r in self.fs.reasons:
             if r:
                 kinds[r] = kinds.get(r, 0) + 1
         detail = ", ".join(f"{n} {k}" for k, n in sorted(kinds.items()))
-        return skipped(f"only {int(usable.sum())} of {K} frames have usable features"
-                       + (f" ({detail})" if detail else ""), used=int(usable.sum()))
+        return (f"only {self.used} of {self.K} frames have usable features"
+                + (f" ({detail})" if detail else ""))
 
-    # ---- sequential pairs with the IMU prior (nominal calibration)
-    t0 = time.perf_counter()
-    report("pairs", 0.0)
-    R_imu_cam = np.full((K, 3, 3), np.nan)
-    q_f = quat.slerp(imu_ts, q_imu, np.clip(cam_ts, imu_ts[0], imu_ts[-1]))
-    R_imu_cam[:] = quat.to_matrix(q_f)
-    rays = frame_rays(fs, cam)
-    ps = select_pairs(R_imu_cam, cam_ts, usable, cam, p.pairs, loops=False)
-    seq = match_pairs(fs, rays, ps.ij, R_imu_cam, cam_ts, cam, p.match, seed=p.seed,
-                      progress=lambda f: report("pairs", f))
-    stages["pairs"] = time.perf_counter() - t0
-    report("pairs", 1.0)
-    if len(seq) < p.min_pairs:
-        return skipped(f"only {len(seq)} of {len(ps)} frame pairs matched (need "
-                       f"{p.min_pairs})", used=int(usable.sum()), pairs=seq)
+    def sequential_pairs(self) -> str:
+        """Sequential pairs with the IMU prior (nominal calibration, no time offset)."""
+        p, cam, ts = self.p, self.cam, self.cam_ts
+        its = self.imu_ts
+        R = quat.to_matrix(quat.slerp(its, self.q_imu, np.clip(ts, its[0], its[-1])))
+        self.rays = frame_rays(self.fs, cam)
+        ps = select_pairs(R, ts, self.usable, cam, p.pairs, loops=False)
+        self.seq = match_pairs(self.fs, self.rays, ps.ij, R, ts, cam, p.match, seed=p.seed,
+                               progress=lambda f: self.report("pairs", f))
+        if len(self.seq) < p.min_pairs:
+            return f"only {len(self.seq)} of {len(ps)} frame pairs matched (need {p.min_pairs})"
+        return ""
 
-    # ---- calibration
-    t0 = time.perf_counter()
-    report("calibration", 0.0)
-    offset, R_bc, calib_note = 0.0, np.eye(3), ""
-    if p.estimate_time_offset or p.estimate_camera_rotation:
-        cp = CalibParams(**{**p.calib.__dict__, "max_offset_s": max(lim, p.calib.fine_step_s),
-                            "estimate_rotation": p.estimate_camera_rotation})
+    def calibration(self) -> str:
+        p = self.p
+        if not (p.estimate_time_offset or p.estimate_camera_rotation):
+            return ""
+        lim = float(p.max_time_offset_s) if p.estimate_time_offset else 0.0
+        cp = replace(p.calib, max_offset_s=max(lim, p.calib.fine_step_s),
+                     estimate_rotation=p.estimate_camera_rotation)
         if not p.estimate_time_offset:
-            cp = CalibParams(**{**cp.__dict__, "coarse_step_s": cp.fine_step_s,
-                                "max_offset_s": cp.fine_step_s})
-        cr = estimate_calibration(seq, cam_ts, imu_ts, q_imu, cp)
-        offset = cr.time_offset_s if p.estimate_time_offset else 0.0
-        R_bc = cr.R_body_cam
-        calib_note = cr.note
-    stages["calibration"] = time.perf_counter() - t0
-    report("calibration", 1.0)
+            cp = replace(cp, coarse_step_s=cp.fine_step_s, max_offset_s=cp.fine_step_s)
+        cr = estimate_calibration(self.seq, self.cam_ts, self.imu_ts, self.q_imu, cp)
+        self.offset = cr.time_offset_s if p.estimate_time_offset else 0.0
+        self.R_bc = cr.R_body_cam
+        if cr.note:
+            self.notes.append(cr.note)
+        return ""
 
-    # ---- fusion: frame nodes inside the IMU range after the offset
-    t0 = time.perf_counter()
-    report("fusion", 0.0)
-    node_ts_all = cam_ts + offset
-    inside = (node_ts_all >= imu_ts[0]) & (node_ts_all <= imu_ts[-1])
-    frames_in = np.flatnonzero(inside)
-    if frames_in.size < 3:
-        return skipped("fewer than 3 frames inside the IMU's time range after the time offset",
-                       offset=offset, R_bc=R_bc, used=0, pairs=seq)
-    node_of = np.full(K, -1, dtype=np.int64)
-    node_of[frames_in] = np.arange(frames_in.size)
-    node_ts = node_ts_all[frames_in]
-    R_imu_n = quat.to_matrix(quat.slerp(imu_ts, q_imu, node_ts))
-    fp = p.fusion
-    fr = fuse_frame_rotations(R_imu_n, node_ts, R_imu_n, seq, node_of, R_bc, fp)
-    report("fusion", 0.4)
-    loops: list[PairRotation] = []
-    if p.loop_closures:
-        R_cam = np.full((K, 3, 3), np.nan)
-        R_cam[frames_in] = fr.R @ R_bc
-        ps2 = select_pairs(R_cam[frames_in], cam_ts[frames_in], usable[frames_in], cam,
-                           p.pairs, loops=True)
-        lp = frames_in[ps2.ij[ps2.loop]] if len(ps2) else np.zeros((0, 2), np.int64)
-        if lp.shape[0]:
-            R_loop = R_cam.copy()
-            R_loop[~inside] = np.eye(3)
-            loops = match_pairs(fs, rays, lp, R_loop, cam_ts, cam, p.match,
-                                base_radius_px=math.inf, seed=p.seed + 1)
-            report("fusion", 0.7)
+    def fusion(self) -> str:
+        """Rotation averaging over the frames inside the IMU range, then loop closures."""
+        p, K = self.p, self.K
+        its = self.imu_ts
+        node_ts_all = self.cam_ts + self.offset
+        inside = (node_ts_all >= its[0]) & (node_ts_all <= its[-1])
+        frames_in = np.flatnonzero(inside)
+        if frames_in.size < 3:
+            return "fewer than 3 frames inside the IMU's time range after the time offset"
+        node_of = np.full(K, -1, dtype=np.int64)
+        node_of[frames_in] = np.arange(frames_in.size)
+        self.node_ts = node_ts_all[frames_in]
+        self.R_imu_n = quat.to_matrix(quat.slerp(its, self.q_imu, self.node_ts))
+        fr = fuse_frame_rotations(self.R_imu_n, self.node_ts, self.R_imu_n, self.seq, node_of,
+                                  self.R_bc, p.fusion)
+        self.report("fusion", 0.4)
+        loops: list[PairRotation] = []
+        if p.loop_closures:
+            R_cam = np.tile(np.eye(3), (K, 1, 1))
+            R_cam[frames_in] = fr.R @ self.R_bc
+            ps2 = select_pairs(R_cam[frames_in], self.cam_ts[frames_in],
+                               self.usable[frames_in], self.cam, p.pairs, loops=True)
+            lp = frames_in[ps2.ij[ps2.loop]] if len(ps2) else np.zeros((0, 2), np.int64)
+            if lp.shape[0]:
+                loops = match_pairs(self.fs, self.rays, lp, R_cam, self.cam_ts, self.cam,
+                                    p.match, base_radius_px=math.inf, seed=p.seed + 1)
+            self.report("fusion", 0.7)
             if loops:
-                fr = fuse_frame_rotations(fr.R, node_ts, R_imu_n, seq + loops, node_of, R_bc,
-                                          fp)
-    all_pairs = seq + loops
-    # pairs the robust loss rejected do not count as used
-    kept = [x for x, w in zip(all_pairs, fr.pair_weight, strict=False) if w >= 0.5] \
-        if fr.pair_weight.shape[0] == len(all_pairs) else all_pairs
-    loop_ids = {id(x) for x in loops}
-    n_loops = sum(1 for x in kept if id(x) in loop_ids)
-    stages["fusion"] = time.perf_counter() - t0
-    report("fusion", 1.0)
+                fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n, self.seq + loops,
+                                          node_of, self.R_bc, p.fusion)
+        self.fr = fr
+        all_pairs = [x for x in self.seq + loops if node_of[x.i] >= 0 and node_of[x.j] >= 0]
+        # pairs the robust loss turned down do not count as used
+        w = fr.pair_weight if fr.pair_weight.shape[0] == len(all_pairs) else \
+            np.ones(len(all_pairs))
+        self.kept = [x for x, wi in zip(all_pairs, w, strict=True) if wi >= 0.5]
+        loop_ids = {id(x) for x in loops}
+        self.n_loops = sum(1 for x in self.kept if id(x) in loop_ids)
+        self.used = int(np.count_nonzero(self.usable & inside))
+        return ""
 
-    # ---- back to every IMU sample
-    t0 = time.perf_counter()
-    report("smoother", 0.0)
-    q_ref = correct_samples(imu_ts, q_imu, node_ts, R_imu_n, fr.R)
-    smoother_note = ""
-    if p.use_smoother:
-        try:
-            q_ref = _smooth_with_priors(samples, q0, q_ref, node_ts, fr.R, p)
-        except ImportError:
-            smoother_note = "smoother priors unavailable; corrections interpolated"
-        except EstimationError as err:
-            smoother_note = f"smoother failed ({err}); corrections interpolated"
-    stages["smoother"] = time.perf_counter() - t0
-    report("smoother", 1.0)
-    used = int(np.count_nonzero(usable & inside))
+    def smoother(self) -> str:
+        """Back to every IMU sample: the smoother with the frame priors."""
+        q_ref = correct_samples(self.imu_ts, self.q_imu, self.node_ts, self.R_imu_n,
+                                self.fr.R)
+        if self.p.use_smoother:
+            try:
+                q_ref = _smooth_with_priors(self.samples, self.q0, q_ref, self.node_ts,
+                                            self.fr.R, self.p)
+            except ImportError:
+                self.notes.append("smoother priors unavailable; corrections interpolated")
+            except (EstimationError, DataError) as err:
+                self.notes.append(f"smoother failed ({err}); corrections interpolated")
+        self.q_ref = q_ref
+        return ""
 
-    # ---- guard
-    notes = "; ".join(n for n in (calib_note, smoother_note) if n)
-    if not p.guard:
-        return result(True, "accepted (no guard)" + (f"; {notes}" if notes else ""), q_ref,
-                      offset, R_bc, used, kept, n_loops, refined=q_ref)
-    t0 = time.perf_counter()
-    report("guard", 0.0)
-    imu_frames = frame_orientations(cam_ts, imu_ts, q_imu, 0.0)
-    ref = frame_orientations(cam_ts, imu_ts, q_ref, offset)
-    Rr = ref.R.copy()
-    Rr[ref.used] = Rr[ref.used] @ R_bc
-    verdict = check_refinement(samples, camera, cam, q_imu, imu_frames, q_ref,
-                               FrameOrientations(R=Rr, used=ref.used), p.guard_params)
-    stages["guard"] = time.perf_counter() - t0
-    report("guard", 1.0)
-    g = {"overlap_imu": verdict.overlap_imu, "overlap_refined": verdict.overlap_refined,
-         "gravity_imu_deg": verdict.gravity_imu_deg,
-         "gravity_refined_deg": verdict.gravity_refined_deg}
-    reason = verdict.reason + (f"; {notes}" if notes else "")
-    if verdict.accepted:
-        return result(True, reason, q_ref, offset, R_bc, used, kept, n_loops, g, q_ref)
-    return result(False, reason, q_imu, offset, R_bc, used, kept, n_loops, g, q_ref)
+    def finish(self) -> CameraRefinement:
+        """The guard decides (or not, with ``guard=False``)."""
+        notes = "; ".join(self.notes)
+        tail = f"; {notes}" if notes else ""
+        q_ref = self.q_ref
+        if not self.p.guard:
+            return self.result(True, "accepted (no guard)" + tail, q_ref)
+        t0 = time.perf_counter()
+        self.report("guard", 0.0)
+        imu_frames = frame_orientations(self.cam_ts, self.imu_ts, self.q_imu, 0.0)
+        ref = frame_orientations(self.cam_ts, self.imu_ts, q_ref, self.offset)
+        Rr = ref.R.copy()
+        Rr[ref.used] = Rr[ref.used] @ self.R_bc
+        v = check_refinement(self.samples, self.camera, self.cam, self.q_imu, imu_frames, q_ref,
+                             FrameOrientations(R=Rr, used=ref.used), self.p.guard_params)
+        self.stages["guard"] = time.perf_counter() - t0
+        self.report("guard", 1.0)
+        g = {"overlap_imu": v.overlap_imu, "overlap_refined": v.overlap_refined,
+             "gravity_imu_deg": v.gravity_imu_deg, "gravity_refined_deg": v.gravity_refined_deg}
+        return self.result(v.accepted, v.reason + tail, q_ref if v.accepted else self.q_imu, g)
 
 
 def _smooth_with_priors(samples: ImuSamples, q0: np.ndarray, q_init: np.ndarray,

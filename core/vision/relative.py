@@ -279,13 +279,15 @@ def match_pairs(features, rays: list[np.ndarray], ij: np.ndarray, R_cam: np.ndar
                 ts: np.ndarray, camera, params: MatchParams | None = None,
                 base_radius_px: float = 12.0, radius_px_per_s: float = 4.0,
                 max_radius_px: float | None = None, seed: int = 0,
-                progress=None) -> list[PairRotation]:
+                progress=None, retry_unguided: bool = True) -> list[PairRotation]:
     """Estimate :class:`PairRotation` for every pair ``ij`` (P, 2) that passes.
 
     The prior of pair ``(i, j)`` is ``R_cam[j]^T R_cam[i]`` (camera -> world rotations from
     the current estimate); the search radius is ``base_radius_px + radius_px_per_s |t_j -
     t_i|`` pixels (the estimate's drift grows with the time between the frames), capped at
-    ``max_radius_px`` (default: half the image width).
+    ``max_radius_px`` (default: half the image width). With ``retry_unguided``, a
+    consecutive pair that fails guided matching is matched once more without the prior (the
+    IMU prior is wrong where the gyro saturated).
     """
     p = params or MatchParams()
     rng = np.random.default_rng(seed)
@@ -299,6 +301,10 @@ def match_pairs(features, rays: list[np.ndarray], ij: np.ndarray, R_cam: np.ndar
         radius = min(cap, base_radius_px + radius_px_per_s * abs(ts[j] - ts[i]))
         r = pair_rotation(i, j, features.frames[i], features.frames[j], rays[i], rays[j],
                           R_prior, camera, radius, p, rng, f, cache)
+        if r is None and retry_unguided and j - i == 1 and np.isfinite(radius):
+            # the prior may be wrong (gyro saturation, a jolt): match without it
+            r = pair_rotation(i, j, features.frames[i], features.frames[j], rays[i], rays[j],
+                              R_prior, camera, None, p, rng, f, cache)
         if r is not None:
             out.append(r)
         if progress is not None and n % 64 == 63:
