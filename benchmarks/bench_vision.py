@@ -103,7 +103,10 @@ def anchor(seed: int, world_name: str, duration: float, n: int) -> tuple[float, 
     imgs = [np.ascontiguousarray(rig.camera.frames[k][:, :, ::-1]) for k in idx]
     st = cv2.Stitcher_create(cv2.Stitcher_PANORAMA)
     t0 = time.perf_counter()
-    status, _ = st.stitch(imgs)
+    try:
+        status, _ = st.stitch(imgs)
+    except cv2.error:  # e.g. too few features to match in some images
+        status = -1
     return time.perf_counter() - t0, int(status)
 
 

@@ -43,6 +43,11 @@ class FeatureParams:
             a fifth of a 320x240 frame).
         levels: ORB pyramid levels (scale factor 1.2). Default 3: a rotating camera sees no
             scale change, and fewer levels are faster and localise better.
+        retry_fast_threshold: a frame with fewer than ``retry_below`` keypoints is detected
+            again with this FAST threshold (low-contrast scenes: sky, dusk). Default 4.
+        retry_below: see ``retry_fast_threshold``. Default 0 (off: on the dusk scene it made
+            145 instead of 288 frames usable but the yaw error rose 0.57 -> 0.98 deg, the
+            low-threshold corners give weak, biased pairs).
         downscale: detect on the frame resized by this factor (<= 1; keypoints are mapped
             back to full-resolution pixels). Default 1.0 (measured: 0.5 loses accuracy on
             320x240 frames; use it for large frames).
@@ -58,6 +63,8 @@ class FeatureParams:
     fast_threshold: int = 12
     edge_threshold: int = 19
     levels: int = 3
+    retry_fast_threshold: int = 4
+    retry_below: int = 0
     downscale: float = 1.0
     clip_level: int = 250
     dark_level: int = 8
@@ -159,6 +166,14 @@ def frame_features(frame: np.ndarray, params: FeatureParams,
     if orb is None:
         orb = _make_orb(params)
     kps, desc = orb.detectAndCompute(grey, mask)
+    if len(kps) < params.retry_below and params.retry_fast_threshold < params.fast_threshold:
+        orb.setFastThreshold(int(params.retry_fast_threshold))
+        try:
+            kps2, desc2 = orb.detectAndCompute(grey, mask)
+        finally:
+            orb.setFastThreshold(int(params.fast_threshold))
+        if len(kps2) > len(kps):
+            kps, desc = kps2, desc2
     if desc is None or len(kps) < params.min_features:
         return _EMPTY, "few features"
     uv = np.array([kp.pt for kp in kps], dtype=np.float64)
