@@ -54,6 +54,13 @@ class RefineParams:
         min_pairs: fewer matched sequential pairs than this -> skipped. Default 10.
         prior_sigma_deg: std of the per-frame orientation priors in the smoother, degrees.
             Default 0.05.
+        heading_window_s: the refined heading is aligned (one rotation about world z) to the
+            IMU-only heading over the first this many seconds (or the static start if
+            longer): the recording's heading gauge stays. Default 1.0.
+        smoother_bias_walk: gyro-bias random walk of the smoother run with the frame
+            priors, rad/s/sqrt(s). Default 2e-3 (the IMU-only default, 1e-4, keeps the bias
+            nearly constant: with priors only after the static start it then bent the
+            start's heading by 0.13 deg on the webcam rig).
         use_smoother: run the IMU smoother with the frame priors (else interpolate the
             per-frame corrections between frames). Default True.
         guard: run the ground-truth-free acceptance checks. Default True.
@@ -68,6 +75,8 @@ class RefineParams:
     min_frames: int = 10
     min_pairs: int = 10
     prior_sigma_deg: float = 0.05
+    heading_window_s: float = 1.0
+    smoother_bias_walk: float = 2e-3
     use_smoother: bool = True
     guard: bool = True
     seed: int = 0
@@ -93,7 +102,8 @@ class CameraRefinement:
         accepted: whether the refinement replaced the IMU-only estimate.
         reason: why accepted / why kept IMU-only / ``"refinement skipped: <reason>"``.
         time_offset_s: IMU clock minus camera clock, seconds (a frame stamped ``t`` was taken
-            at IMU time ``t + time_offset_s``).
+            at IMU time ``t + time_offset_s``); estimated even when not accepted (then
+            :meth:`frame_rotations` does not apply it).
         R_body_cam: (3, 3) camera-frame rays -> body frame.
         camera_rotation_deg: angle of ``R_body_cam``, degrees.
         frames_used: frames with features inside the IMU's time range.
@@ -143,10 +153,15 @@ class CameraRefinement:
     def frame_rotations(self, traj_ts: np.ndarray, cam_ts: np.ndarray) -> np.ndarray:
         """(K, 3, 3) camera -> world rotation of each frame (for the stitcher): the trajectory
         ``(traj_ts, self.quat)`` slerped at ``cam_ts + time_offset_s``, times ``R_body_cam``.
-        NaN rows where a frame time falls outside the trajectory."""
-        ori = frame_orientations(cam_ts, traj_ts, self.quat, self.time_offset_s)
+        When the refinement was not accepted, ``quat`` is the IMU-only input and the frames
+        are placed as without the camera (no time offset, nominal camera): the estimates
+        are reported but not applied. NaN rows where a frame time falls outside the
+        trajectory."""
+        offset = self.time_offset_s if self.accepted else 0.0
+        R_bc = self.R_body_cam if self.accepted else np.eye(3)
+        ori = frame_orientations(cam_ts, traj_ts, self.quat, offset)
         R = ori.R.copy()
-        R[ori.used] = R[ori.used] @ self.R_body_cam
+        R[ori.used] = R[ori.used] @ R_bc
         return R
 
 
@@ -383,7 +398,8 @@ class _Run:
                 self.notes.append("smoother priors unavailable; corrections interpolated")
             except (EstimationError, DataError) as err:
                 self.notes.append(f"smoother failed ({err}); corrections interpolated")
-        self.q_ref = q_ref
+        self.q_ref = _keep_start_heading(self.samples, q_ref, self.q_imu,
+                                         self.p.heading_window_s)
         return ""
 
     def finish(self) -> CameraRefinement:
@@ -408,6 +424,20 @@ class _Run:
         return self.result(v.accepted, v.reason + tail, q_ref if v.accepted else self.q_imu, g)
 
 
+def _keep_start_heading(samples: ImuSamples, q_ref: np.ndarray, q_imu: np.ndarray,
+                        window_s: float) -> np.ndarray:
+    """Rotate ``q_ref`` about world z so that its heading over the first ``window_s`` seconds
+    (at least the static start) is the IMU-only one: the heading gauge of the recording (yaw
+    0 at the start, ``core.initial``) stays where the user had it; the camera only removes
+    the drift after it. Tilt and every relative rotation are unchanged."""
+    from core.evaluation import rotate_yaw, yaw_alignment
+
+    ts = np.asarray(samples.ts, dtype=np.float64)
+    n = max(int(np.searchsorted(ts, ts[0] + window_s)), int(samples.static_end), 1)
+    psi = yaw_alignment(q_ref[:n], q_imu[:n])
+    return quat.normalize(rotate_yaw(q_ref, psi))
+
+
 def _smooth_with_priors(samples: ImuSamples, q0: np.ndarray, q_init: np.ndarray,
                         node_ts: np.ndarray, R_nodes: np.ndarray, p: RefineParams) -> np.ndarray:
     """The banded IMU smoother with the frame rotations as unary priors (raises ImportError
@@ -417,5 +447,10 @@ def _smooth_with_priors(samples: ImuSamples, q0: np.ndarray, q_init: np.ndarray,
     idx, target = sample_priors(samples.ts, q_init, node_ts, R_nodes)
     priors = OrientationPriors(index=idx, quat=target,
                                sigma_rad=np.full(idx.shape[0], math.radians(p.prior_sigma_deg)))
-    sm = Smoother(samples, q0, q_init=q_init, priors=priors)
+    from core.smoother import SmootherParams
+
+    # the camera observes the gyro bias; let it wander (a constant bias fitted to the whole
+    # recording would bend the heading of the static start, where there are no frames)
+    sp = SmootherParams(gyro_bias_walk=p.smoother_bias_walk)
+    sm = Smoother(samples, q0, params=sp, q_init=q_init, priors=priors)
     return np.asarray(sm.run().quat, dtype=np.float64)
