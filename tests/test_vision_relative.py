@@ -68,3 +68,14 @@ def test_pair_without_overlap_is_rejected() -> None:
     pr = pair_rotation(0, 1, fs.frames[0], fs.frames[1], rays[0], rays[1], Rj.T @ Ri, cam,
                        None, MatchParams(), np.random.default_rng(0), focal_px(cam))
     assert pr is None
+
+
+def test_two_point_rotations_are_exact_on_noise_free_pairs() -> None:
+    from core.vision.relative import two_point_rotations
+
+    rng = np.random.default_rng(2)
+    R = quat.to_matrix(quat.normalize(rng.normal(size=(5, 4))))
+    a = rng.normal(size=(5, 2, 3))
+    a /= np.linalg.norm(a, axis=-1, keepdims=True)
+    b = np.einsum("hij,hkj->hki", R, a)
+    np.testing.assert_allclose(two_point_rotations(a, b), R, atol=1e-9)

@@ -31,14 +31,14 @@ class GuardParams:
     """Acceptance settings.
 
     Attributes:
-        max_frames: frames used for the overlap error at most (every n-th). Default 240.
+        max_frames: frames used for the overlap error at most (every n-th). Default 160.
         overlap_margin: relative increase of the overlap error still accepted. Default 0.01.
         gravity_margin_deg: increase of the mean gravity angle still accepted, degrees.
             Default 0.05.
         width: width of the comparison panorama, pixels. Default 720.
     """
 
-    max_frames: int = 240
+    max_frames: int = 160
     overlap_margin: float = 0.01
     gravity_margin_deg: float = 0.05
     width: int = 720

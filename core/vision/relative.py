@@ -11,9 +11,9 @@ Steps (:func:`pair_rotation`):
    keypoint of frame ``i`` lands in frame ``j``; only keypoints of ``j`` within
    ``search_radius_px`` of the prediction are candidates (a mask for OpenCV's brute-force
    Hamming matcher), then Lowe's ratio test among them.
-2. **RANSAC on rotations**: hypotheses from random 2-point samples solved by Kabsch (batched
-   3x3 SVDs; the prior itself is hypothesis 0), inliers within ``inlier_px`` (converted to an
-   angle with the focal length).
+2. **RANSAC on rotations**: hypotheses from random 2-point samples in closed form (the
+   triads of the two bearings, no SVD; the prior itself is hypothesis 0), inliers within
+   ``inlier_px`` (converted to an angle with the focal length).
 3. **Refinement**: Kabsch on the inliers, inliers re-selected, Kabsch again.
 4. Kept only with ``min_inliers`` inliers, an inlier ratio of ``min_inlier_ratio`` and an RMS
    angular residual below ``max_residual_deg``.
@@ -40,7 +40,7 @@ class MatchParams:
             the ratio test. Default 8.
         max_hamming: matches with a larger descriptor distance are dropped. Default 80.
         inlier_px: RANSAC inlier threshold, pixels (at the camera's focal length). Default 2.0.
-        ransac_iters: RANSAC hypotheses. Default 64.
+        ransac_iters: RANSAC hypotheses (besides the prior). Default 48.
         min_inliers: a pair needs at least this many inliers. Default 15.
         min_inlier_ratio: and this fraction of its matches as inliers. Default 0.25.
         max_residual_deg: and an RMS inlier residual below this, degrees. Default 0.25.
@@ -50,7 +50,7 @@ class MatchParams:
     candidates: int = 8
     max_hamming: int = 80
     inlier_px: float = 2.0
-    ransac_iters: int = 64
+    ransac_iters: int = 48
     min_inliers: int = 15
     min_inlier_ratio: float = 0.25
     max_residual_deg: float = 0.25
@@ -169,6 +169,26 @@ def guided_matches(fi: FrameFeatures, fj: FrameFeatures, pred_uv: np.ndarray,
     return np.stack([ii[first], jj[first]], -1).astype(np.int64)
 
 
+def _triads(x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """Orthonormal frames (..., 3, 3) (columns) from two unit vectors: the bisector, the
+    normal of their plane and the third axis (symmetric in the two vectors)."""
+    e1 = x1 + x2
+    e1 /= np.maximum(np.linalg.norm(e1, axis=-1, keepdims=True), 1e-12)
+    e2 = np.cross(x1, x2)
+    e2 /= np.maximum(np.linalg.norm(e2, axis=-1, keepdims=True), 1e-12)
+    e3 = np.cross(e1, e2)
+    return np.stack([e1, e2, e3], axis=-1)
+
+
+def two_point_rotations(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotations (H, 3, 3) with ``R a_k ~ b_k`` from bearing pairs ``a, b`` (H, 2, 3): the
+    triad of ``b`` times the transposed triad of ``a`` (closed form; exact for noise-free
+    pairs, no SVD: the RANSAC hypotheses)."""
+    Ta = _triads(a[:, 0], a[:, 1])
+    Tb = _triads(b[:, 0], b[:, 1])
+    return Tb @ np.swapaxes(Ta, 1, 2)
+
+
 def robust_rotation(a: np.ndarray, b: np.ndarray, R_prior: np.ndarray, thr_rad: float,
                     iters: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC + refinement of ``b ~ R a`` (unit bearings (M, 3)); returns ``(R, inlier mask)``."""
@@ -178,7 +198,7 @@ def robust_rotation(a: np.ndarray, b: np.ndarray, R_prior: np.ndarray, thr_rad: 
         s = rng.integers(0, M, size=(iters, 2))
         s = s[s[:, 0] != s[:, 1]]
         if s.shape[0]:
-            hyps.append(kabsch(a[s], b[s]))
+            hyps.append(two_point_rotations(a[s], b[s]))
     H = np.concatenate(hyps, axis=0)  # (h, 3, 3)
     Ha = H @ a.T  # (h, 3, M)
     err2 = 2.0 - 2.0 * np.einsum("him,mi->hm", Ha, b)  # chord^2 ~ angle^2 (unit vectors)
