@@ -97,10 +97,11 @@ def run_rig(seed: int, world_name: str, duration: float, width: int) -> dict:
 
 
 def anchor(seed: int, world_name: str, duration: float, n: int) -> tuple[float, int]:
-    """cv2.Stitcher (PANORAMA) on ``n`` evenly spaced frames of the first 45 % of the rig
-    (before its first low-texture stretch, where the Stitcher fails): (seconds, status)."""
+    """cv2.Stitcher (PANORAMA) on ``n`` frames, every 10th from the first (before the rig's
+    first low-texture stretch: with a blank frame in the set the Stitcher aborts with a
+    FLANN assertion): (seconds, status; -1 = OpenCV error)."""
     rig = make_rig(seed, duration_s=duration, world_image=world_name)
-    idx = np.linspace(0, int(0.45 * (len(rig.camera) - 1)), n).astype(int)
+    idx = np.minimum(np.arange(n) * 10, len(rig.camera) - 1)
     imgs = [np.ascontiguousarray(rig.camera.frames[k][:, :, ::-1]) for k in idx]
     st = cv2.Stitcher_create(cv2.Stitcher_PANORAMA)
     t0 = time.perf_counter()
