@@ -57,3 +57,14 @@ def test_features_are_cached_per_camera() -> None:
     other[0] = 0
     c = detect_features(other, ts)  # another buffer: detected again
     assert not c.usable[0] and a.usable[0]
+
+
+def test_course_layout_frames_give_the_same_features() -> None:
+    frames = _textured(3, seed=2)
+    course = np.ascontiguousarray(np.moveaxis(frames, 0, -1))  # (H, W, 3, K) as in cam.p
+    view = np.moveaxis(course, -1, 0)  # the (K, H, W, 3) view core.io hands out
+    a = detect_features(frames, np.arange(3.0), use_cache=False)
+    b = detect_features(view, np.arange(3.0), use_cache=False)
+    for fa, fb in zip(a.frames, b.frames, strict=True):
+        np.testing.assert_array_equal(fa.uv, fb.uv)
+        np.testing.assert_array_equal(fa.desc, fb.desc)
