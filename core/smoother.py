@@ -61,11 +61,13 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
+from core.so3 import hat, left_jacobian_inv, right_jacobian, right_jacobian_inv
 
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
 G0 = 9.80665
@@ -245,41 +247,79 @@ class SmootherResult:
         return self.state.quat
 
 
-# ----------------------------------------------------------------------------- SO(3) helpers
+# ----------------------------------------------------------------------------- fast quaternions
+# Plain float64 numpy on (N, 4) wxyz arrays, the same formulas as core.quaternion without its
+# array-API genericity (3-6x faster at these sizes; the smoother evaluates them every step).
 
 
-def _hat(v: np.ndarray) -> np.ndarray:
-    """Skew matrices ``[v]x`` (..., 3, 3) with ``[v]x u = v x u``."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], -1),
-        np.stack([v[..., 2], z, -v[..., 0]], -1),
-        np.stack([-v[..., 1], v[..., 0], z], -1),
-    ], -2)
+def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product ``p o q`` of (N, 4) wxyz arrays."""
+    pw, px, py, pz = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
+    qw, qx, qy, qz = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
+    out[:, 0] = pw * qw - px * qx - py * qy - pz * qz
+    out[:, 1] = pw * qx + px * qw + py * qz - pz * qy
+    out[:, 2] = pw * qy - px * qz + py * qw + pz * qx
+    out[:, 3] = pw * qz + px * qy - py * qx + pz * qw
+    return out
 
 
-def _jr(phi: np.ndarray) -> np.ndarray:
-    """Right Jacobian of SO(3), ``Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d)``, (..., 3, 3)."""
-    th2 = np.sum(phi * phi, -1)
-    small = th2 < 1e-8
-    th = np.sqrt(np.where(small, 1.0, th2))
-    th2s = np.where(small, 1.0, th2)
-    a = np.where(small, 0.5 - th2 / 24.0, (1 - np.cos(th)) / th2s)
-    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - np.sin(th)) / (th2s * th))
-    K = _hat(phi)
-    return np.eye(3) - a[..., None, None] * K + b[..., None, None] * (K @ K)
+def _qconj(q: np.ndarray) -> np.ndarray:
+    out = -q
+    out[:, 0] = q[:, 0]
+    return out
 
 
-def _jr_inv(phi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobian of SO(3), ``Log(Exp(phi) Exp(d)) ~ phi + Jr^-1(phi) d``."""
-    th2 = np.sum(phi * phi, -1)
-    small = th2 < 1e-8
-    th = np.sqrt(np.where(small, 1.0, th2))
-    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
-                 1.0 / np.where(small, 1.0, th2)
-                 - (1 + np.cos(th)) / (2 * th * np.where(small, 1.0, np.sin(th))))
-    K = _hat(phi)
-    return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
+def _qexp(phi: np.ndarray) -> np.ndarray:
+    """Unit quaternions (N, 4) of rotation vectors ``phi`` (N, 3), rad."""
+    th2 = np.einsum("ij,ij->i", phi, phi)
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    half = 0.5 * th
+    k = np.where(small, 0.5 - th2 / 48.0, np.sin(half) / np.where(small, 1.0, th))
+    out = np.empty((phi.shape[0], 4))
+    out[:, 0] = np.cos(half)
+    out[:, 1:] = phi * k[:, None]
+    return out
+
+
+def _qlog(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3), rad, angle in [0, pi], of unit quaternions (N, 4)."""
+    w = q[:, 0]
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    v = q[:, 1:]
+    n2 = np.einsum("ij,ij->i", v, v)
+    small = n2 < 1e-12
+    n = np.sqrt(np.where(small, 1.0, n2))
+    ws = np.where(small, w, 1.0)
+    ratio = np.where(small, 2.0 / ws - 2.0 * n2 / (3.0 * ws**3), 2.0 * np.arctan2(n, w) / n)
+    return v * (ratio * sign)[:, None]
+
+
+def _qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors (N, 3) by unit quaternions (N, 4): ``q v q^-1``."""
+    u = q[:, 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + q[:, :1] * t + np.cross(u, t)
+
+
+def _qmat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4), body -> world."""
+    w, x, y, z = np.ascontiguousarray(q.T)
+    R = np.empty((9, q.shape[0]))
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    R[0] = 1 - 2 * (yy + zz)
+    R[1] = 2 * (xy - wz)
+    R[2] = 2 * (xz + wy)
+    R[3] = 2 * (xy + wz)
+    R[4] = 1 - 2 * (xx + zz)
+    R[5] = 2 * (yz - wx)
+    R[6] = 2 * (xz - wy)
+    R[7] = 2 * (yz + wx)
+    R[8] = 1 - 2 * (xx + yy)
+    return np.ascontiguousarray(R.T).reshape(-1, 3, 3)
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -302,6 +342,8 @@ class _Problem:
     prior_quat_inv: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # (M, 4)
     prior_info: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) 1/rad^2
     prior_k: float = 3.0
+    acc_hat: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (T-1,) [a]x
+    acc_cross2: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # [a]x^T [a]x
 
 
 def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
@@ -334,11 +376,17 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
         extra = {"use_gauge": False, "prior_index": idx,
                  "prior_quat_inv": quat.conjugate(q_target), "prior_info": info,
                  "prior_k": float(priors.huber_k)}
+    acc = np.asarray(samples.acc[:-1], dtype=np.float64)
+    acc_cross2 = -acc[:, :, None] * acc[:, None, :]
+    for k in range(3):
+        acc_cross2[:, k, k] += np.sum(acc * acc, -1)
     return _Problem(
+        acc_hat=hat(acc),
+        acc_cross2=acc_cross2,
         tau=tau,
         gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
               "end": gyro[1:]}[p.gyro_timing],  # (T-1, 3) rate of each step
-        acc=np.asarray(samples.acc[:-1], dtype=np.float64),
+        acc=acc,
         w_motion=w_motion,
         w_vel=1.0 / (p.acc_noise**2 * tau_r),
         w_vprior=w_vprior,
@@ -349,19 +397,19 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
 
 
 def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
-    """Unwhitened residuals of the current state."""
+    """Unwhitened residuals of the current state (and the step rotation vectors ``phi``)."""
     q = st.quat
     phi = pb.tau[:, None] * (pb.gyro - st.gyro_bias[:-1])
-    rel = quat.multiply(quat.conjugate(q[:-1]), q[1:])
-    r_m = quat.to_rotvec(quat.multiply(quat.conjugate(quat.from_rotvec(phi)), rel))
-    a_world = quat.rotate(q[:-1], pb.acc)
+    rel = _qmul(_qconj(q[:-1]), q[1:])
+    r_m = _qlog(_qmul(_qconj(_qexp(phi)), rel))
+    a_world = _qrot(q[:-1], pb.acc)
     r_v = st.velocity[1:] - st.velocity[:-1] - pb.tau[:, None] * G0 * (a_world - _E3)
     return {
         "motion": r_m,
         "phi": phi,
         "vel": r_v,
         "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
-        "prior": quat.to_rotvec(quat.multiply(pb.prior_quat_inv, q[pb.prior_index])),
+        "prior": _qlog(_qmul(pb.prior_quat_inv, q[pb.prior_index])),
     }
 
 
@@ -376,132 +424,223 @@ def _huber_cost(z2: np.ndarray, k: float) -> np.ndarray:
     return np.where(z <= k, 0.5 * z2, k * z - 0.5 * k * k)
 
 
+def _sq(a: np.ndarray) -> np.ndarray:
+    """Row-wise squared norms of (N, 3)."""
+    return np.einsum("ij,ij->i", a, a)
+
+
 def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float:
+    """Robust cost (sum of squared whitened residuals / 2, Huber on velocity and priors)."""
     r = _residuals(pb, st) if res is None else res
-    c = 0.5 * np.sum(pb.w_motion * np.sum(r["motion"] ** 2, -1))
-    c += np.sum(_huber_cost(pb.w_vel * np.sum(r["vel"] ** 2, -1), p.huber_k))
-    c += 0.5 * np.sum(pb.w_vprior * np.sum(st.velocity**2, -1))
-    c += 0.5 * np.sum(pb.w_bg_walk * np.sum(r["bg_walk"] ** 2, -1))
+    c = 0.5 * np.dot(pb.w_motion, _sq(r["motion"]))
+    c += np.sum(_huber_cost(pb.w_vel * _sq(r["vel"]), p.huber_k))
+    c += 0.5 * np.dot(pb.w_vprior, _sq(st.velocity))
+    c += 0.5 * np.dot(pb.w_bg_walk, _sq(r["bg_walk"]))
     c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
-    c += np.sum(_huber_cost(np.sum(pb.prior_info * r["prior"] ** 2, -1), pb.prior_k))
+    if pb.prior_index.size:
+        c += np.sum(_huber_cost(np.sum(pb.prior_info * r["prior"] ** 2, -1), pb.prior_k))
     return float(c)
 
 
-def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
-    """Block-tridiagonal Gauss-Newton system: diagonal blocks D (T, n, n), sub-diagonal blocks
-    O (T-1, n, n) (row block t+1, column block t) and gradient g (T, n) = J^T W r."""
+# ----------------------------------------------------------------------------- normal equations
+# The solver orders the unknowns of a sample as (velocity, orientation, bias) instead of the
+# state's (orientation, velocity, bias): with that order every non-zero of H lies within 11 of
+# the diagonal (14 in the state's order, 17 for a dense 9 x 9 block tridiagonal matrix), and
+# a banded Cholesky costs ~ bandwidth^2 per unknown. Band d of the lower storage holds
+# H[j + d, j]; in the solver order a sample's block starts at 9 t.
+
+#: solver position -> state index within a sample's block (v, theta, bg)
+_ORDER = np.array([3, 4, 5, 0, 1, 2, 6, 7, 8])
+#: bandwidth (number of sub-diagonals) of H in the solver order
+KD = 11
+_PV, _PTH, _PBG = 0, 3, 6  # first solver position of v, theta, bg
+
+
+@dataclass
+class NormalEquations:
+    """Gauss-Newton system ``H dx = -grad`` of one iteration.
+
+    Attributes:
+        band: (KD + 1, 9 T) Fortran-ordered LAPACK lower band of ``H`` in the solver order
+            (per sample: velocity, orientation, bias); ``band[d, j] = H[j + d, j]``.
+        grad: (T, 9) gradient ``J^T W r`` in the state order (orientation, velocity, bias).
+    """
+
+    band: np.ndarray
+    grad: np.ndarray
+
+    def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
+        """Solve ``H x = rhs`` (both (T, 9), state order) by banded Cholesky (LAPACK
+        ``dpbtrf`` / ``dpbtrs``), O(T KD^2). ``overwrite`` lets it factorise ``band`` in place.
+
+        Raises :class:`scipy.linalg.LinAlgError` if ``H`` is not positive definite."""
+        T = rhs.shape[0]
+        factor, info = dpbtrf(self.band, lower=1, overwrite_ab=int(overwrite))
+        if info != 0:
+            raise LinAlgError(f"banded Cholesky failed at row {info}")
+        b = np.ascontiguousarray(rhs[:, _ORDER]).reshape(-1)
+        y, info = dpbtrs(factor, b, lower=1, overwrite_b=1)
+        if info != 0:  # pragma: no cover - only on malformed arguments
+            raise LinAlgError(f"banded solve failed ({info})")
+        x = np.empty((T, BLOCK))
+        x[:, _ORDER] = y.reshape(T, BLOCK)
+        return x
+
+    def dense(self) -> np.ndarray:
+        """``H`` as a dense (9 T, 9 T) matrix in the state order (tests and small T only)."""
+        n = self.band.shape[1]
+        H = np.zeros((n, n))
+        for d in range(self.band.shape[0]):
+            i = np.arange(n - d)
+            H[i + d, i] = self.band[d, : n - d]
+            H[i, i + d] = self.band[d, : n - d]
+        T = n // BLOCK
+        perm = (BLOCK * np.arange(T)[:, None] + np.argsort(_ORDER)[None, :]).reshape(-1)
+        return H[np.ix_(perm, perm)]
+
+
+def _segments() -> tuple[dict[str, int], int, np.ndarray]:
+    """Layout of the per-sample source rows the assembly writes (t-major, contiguous), and the
+    gather index that turns them into the band: ``panel[t, p, d] = src[t, IDX[p, d]]`` with
+    ``panel`` (T, 9, KD + 1) the memory of the Fortran-ordered (KD + 1, 9 T) band.
+
+    Segments (row-major 3 x 3 unless noted): ``Dth`` H[th_t, th_t]; ``Dbg`` H[bg_t, bg_t];
+    ``dv`` (1) the scalar of H[v_t, v_t] = dv I; ``Dthv`` H[th_t, v_t]; ``M`` (9 x 9) the motion
+    residual's J^T w J over (th_t, bg_t, th_t+1), which holds H[bg_t, th_t] and the motion parts
+    of H[th_t+1, th_t] and H[th_t+1, bg_t]; ``Ovth`` H[v_t+1, th_t]; ``Ovv`` / ``Obb`` (1) the
+    scalars of H[v_t+1, v_t] and H[bg_t+1, bg_t]. Column 0 is zero (band entries outside the
+    sparsity pattern)."""
+    sizes = {"zero": 1, "Dth": 9, "Dbg": 9, "dv": 1, "Dthv": 9, "M": 81, "Ovth": 9, "Ovv": 1,
+             "Obb": 1}
+    off: dict[str, int] = {}
+    k = 0
+    for name, size in sizes.items():
+        off[name] = k
+        k += size
+    idx = np.zeros((BLOCK, KD + 1), dtype=np.intp)
+
+    def put(seg: str, d0: int, p_row: int, p_col: int, width: int = 3, lower: bool = False,
+            m_row: int = 0, m_col: int = 0) -> None:
+        # entry (i, j): H[row p_row + i (+ next sample if d0 >= 9), column p_col + j]
+        for i in range(3):
+            for j in range(3):
+                if lower and i < j:
+                    continue
+                src = off[seg] + (m_row + i) * width + m_col + j
+                idx[p_col + j, d0 + p_row + i - p_col - j] = src
+
+    def put_diag(seg: str, d0: int, p: int) -> None:
+        for j in range(3):
+            idx[p + j, d0] = off[seg]
+
+    put("Dth", 0, _PTH, _PTH, lower=True)
+    put("Dbg", 0, _PBG, _PBG, lower=True)
+    put_diag("dv", 0, _PV)
+    put("Dthv", 0, _PTH, _PV)
+    put("M", 0, _PBG, _PTH, width=9, m_row=3, m_col=0)  # H[bg_t, th_t]
+    put("M", BLOCK, _PTH, _PTH, width=9, m_row=6, m_col=0)  # H[th_t+1, th_t]
+    put("M", BLOCK, _PTH, _PBG, width=9, m_row=6, m_col=3)  # H[th_t+1, bg_t]
+    put("Ovth", BLOCK, _PV, _PTH)
+    put_diag("Ovv", BLOCK, _PV)
+    put_diag("Obb", BLOCK, _PBG)
+    return off, k, idx.reshape(-1)
+
+
+_SEG, _NSRC, _GATHER = _segments()
+
+
+def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
+                      res: dict[str, np.ndarray] | None = None) -> NormalEquations:
+    """Assemble the Gauss-Newton system at ``st`` straight into the banded layout.
+
+    Every sub-block is computed for all samples at once into one t-major source array, which
+    a single gather turns into the band. ``res`` are the residuals of ``st`` if already
+    computed (the line search's)."""
     T = st.quat.shape[0]
-    n = BLOCK
-    D = np.zeros((T, n, n))
-    O = np.zeros((T - 1, n, n))
-    g = np.zeros((T, n))
-    res = _residuals(pb, st)
+    res = _residuals(pb, st) if res is None else res
+    src = np.zeros((T, _NSRC))
 
-    def pair(terms: list[tuple[int, slice, np.ndarray | float]], r: np.ndarray,
-             w: np.ndarray) -> None:
-        """Add a residual r (T-1, 3) of steps t -> t+1 with information w (T-1,); ``terms``
-        are its non-zero Jacobian sub-blocks (side 0 = sample t, 1 = sample t+1; column
-        slice; (T-1, 3, 3) array or a scalar c meaning c I)."""
-        wc = w[:, None, None]
-        for side1, s1, J1 in terms:
-            g_blk = g[:-1] if side1 == 0 else g[1:]
-            if np.isscalar(J1):
-                g_blk[:, s1] += (J1 * w)[:, None] * r
-            else:
-                g_blk[:, s1] += np.einsum("kmi,km->ki", J1, w[:, None] * r)
-            for side2, s2, J2 in terms:
-                if side1 < side2:
-                    continue  # upper triangle: the transpose of a stored block
-                if side1 == side2:
-                    target = D[:-1] if side1 == 0 else D[1:]
-                else:
-                    target = O
-                if np.isscalar(J1) and np.isscalar(J2):
-                    idx1 = np.arange(s1.start, s1.stop)
-                    idx2 = np.arange(s2.start, s2.stop)
-                    target[:, idx1, idx2] += (J1 * J2) * w[:, None]
-                elif np.isscalar(J1):
-                    target[:, s1, s2] += (J1 * wc) * J2
-                elif np.isscalar(J2):
-                    target[:, s1, s2] += (J2 * wc) * np.swapaxes(J1, 1, 2)
-                else:
-                    target[:, s1, s2] += np.swapaxes(J1, 1, 2) @ (wc * J2)
+    def seg(name: str, rows: int = 3, cols: int = 3, n: int = T) -> np.ndarray:
+        o = _SEG[name]
+        return src[:n, o:o + rows * cols].reshape(n, rows, cols)
 
-    # motion residual r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg))
-    r_m = res["motion"]
-    Jinv = _jr_inv(r_m)
-    Rr_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(r_m)), -1, -2)
-    E_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(res["phi"])), -1, -2)
-    JR = Jinv @ Rr_T
-    pair([(0, _TH, -(JR @ E_T)),
-          (0, _BG, (JR @ _jr(res["phi"])) * pb.tau[:, None, None]),
-          (1, _TH, Jinv)], r_m, pb.w_motion)
+    # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
+    # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r); Jm = [J_th_t | J_bg_t | J_th_t+1]
+    r_m, phi = res["motion"], res["phi"]
+    jl_inv = left_jacobian_inv(r_m)
+    Jm = np.empty((T - 1, 3, 9))
+    Jm[:, :, 0:3] = np.matmul(jl_inv, -np.swapaxes(_qmat(_qexp(phi)), 1, 2))
+    Jm[:, :, 3:6] = np.matmul(jl_inv, right_jacobian(phi)) * pb.tau[:, None, None]
+    Jm[:, :, 6:9] = right_jacobian_inv(r_m)
+    wJ = Jm * pb.w_motion[:, None, None]
+    M = seg("M", 9, 9, T - 1)
+    np.matmul(np.swapaxes(Jm, 1, 2), wJ, out=M)  # J^T w J
+    gm = np.einsum("tki,tk->ti", wJ, r_m)  # (T-1, 9) J^T w r
 
-    # velocity residual r = v_{t+1} - v_t - tau g0 (R_t a_t - e3)  (Huber via IRLS)
+    # velocity r = v_{t+1} - v_t - tau g0 (R_t a_t - e3) (Huber via IRLS):
+    # dr/dth_t = tau g0 R_t [a]x = A, dr/dv_t = -I, dr/dv_{t+1} = I;
+    # A^T A = (tau g0)^2 [a]x^T [a]x = (tau g0)^2 (|a|^2 I - a a^T) (R drops out)
     r_v = res["vel"]
-    w_v = pb.w_vel * _huber_weights(pb.w_vel * np.sum(r_v**2, -1), p.huber_k)
-    R = quat.to_matrix(st.quat[:-1])
-    pair([(0, _TH, (pb.tau * G0)[:, None, None] * (R @ _hat(pb.acc))),
-          (0, _V, -1.0),
-          (1, _V, 1.0)], r_v, w_v)
+    w_v = pb.w_vel * _huber_weights(pb.w_vel * _sq(r_v), p.huber_k)
+    s = pb.tau * G0
+    A = np.matmul(_qmat(st.quat[:-1]), pb.acc_hat) * s[:, None, None]
+    Ovth = seg("Ovth", n=T - 1)
+    np.multiply(A, w_v[:, None, None], out=Ovth)  # H[v_t+1, th_t] = w A
+    np.negative(np.swapaxes(Ovth, 1, 2), out=seg("Dthv", n=T - 1))  # H[th_t, v_t] = -w A^T
+    wss = w_v * s * s
+    wr_v = w_v[:, None] * r_v
 
-    # gyro bias random walk
-    pair([(0, _BG, -1.0), (1, _BG, 1.0)], res["bg_walk"], pb.w_bg_walk)
-
-    # unary priors: velocity, initial gyro bias, heading gauge
-    idx = np.arange(3, 6)
-    D[:, idx, idx] += pb.w_vprior[:, None]
-    g[:, _V] += pb.w_vprior[:, None] * st.velocity
-    idx = np.arange(6, 9)
-    D[0, idx, idx] += 1.0 / p.gyro_bias_std**2
-    g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
-    if pb.use_gauge:
+    Dth = seg("Dth")
+    Dth[:-1] = M[:, 0:3, 0:3]
+    Dth[:-1] += pb.acc_cross2 * wss[:, None, None]
+    Dth[1:] += M[:, 6:9, 6:9]
+    if pb.use_gauge:  # heading gauge on sample 0
         u = pb.yaw_axis0
-        D[0, _TH, _TH] += np.outer(u, u) / p.yaw_prior_std**2
-    # absolute-orientation priors r = Log(target^-1 q_i): dr/d(delta_i) = Jr^-1(r)  (Huber)
-    if pb.prior_index.size:
+        Dth[0] += np.outer(u, u) / p.yaw_prior_std**2
+    g = np.zeros((T, BLOCK))
+    g[:-1, _TH] = gm[:, 0:3] + np.einsum("tki,tk->ti", A, wr_v)
+    g[1:, _TH] += gm[:, 6:9]
+    if pb.prior_index.size:  # absolute-orientation priors r = Log(target^-1 q_i), Huber
         r_p = res["prior"]
         info = pb.prior_info * _huber_weights(np.sum(pb.prior_info * r_p**2, -1),
                                               pb.prior_k)[:, None]
-        J = _jr_inv(r_p)
+        J = right_jacobian_inv(r_p)
         np.add.at(g[:, _TH], pb.prior_index, np.einsum("kmi,km->ki", J, info * r_p))
-        Dp = np.einsum("kmi,km,kmj->kij", J, info, J)
-        np.add.at(D, (pb.prior_index, slice(0, 3), slice(0, 3)), Dp)
-    return D, O, g
+        np.add.at(Dth, pb.prior_index, np.einsum("kmi,km,kmj->kij", J, info, J))
+    Dbg = seg("Dbg")
+    Dbg[:-1] = M[:, 3:6, 3:6]
+    walk = np.zeros(T)
+    walk[:-1] += pb.w_bg_walk
+    walk[1:] += pb.w_bg_walk
+    walk[0] += 1.0 / p.gyro_bias_std**2  # prior on the initial bias
+    for k in range(3):
+        Dbg[:, k, k] += walk
+    dv = src[:, _SEG["dv"]]
+    dv[:] = pb.w_vprior
+    dv[:-1] += w_v
+    dv[1:] += w_v
+    src[:-1, _SEG["Ovv"]] = -w_v
+    src[:-1, _SEG["Obb"]] = -pb.w_bg_walk
 
-
-def to_banded(D: np.ndarray, O: np.ndarray) -> np.ndarray:
-    """LAPACK lower banded storage ``ab[d, j] = H[j + d, j]`` of the symmetric block-tridiagonal
-    matrix with diagonal blocks ``D`` (T, n, n) and sub-diagonal blocks ``O`` (T-1, n, n)
-    (``O[t]`` = rows of block t+1, columns of block t). Shape ``(2 n, T n)``: memory and time
-    O(T n^2)."""
-    T, n, _ = D.shape
-    # column c of block t holds rows c..2n-1 of the stacked [D_t; O_t] (2n, n) panel;
-    # ab[d, t n + c] = panel[t, c + d, c] is the (-d)-th diagonal of the panel
-    panel = np.zeros((T, 2 * n, n))
-    panel[:, :n] = D
-    panel[:-1, n:] = O
-    ab = np.zeros((2 * n, T, n))
-    for d in range(2 * n):
-        diag = np.diagonal(panel, offset=-d, axis1=1, axis2=2)  # (T, min(n, 2n - d))
-        ab[d, :, : diag.shape[1]] = diag
-    return ab.reshape(2 * n, T * n)
-
-
-def solve_block_tridiagonal(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Solve ``H x = g`` for the symmetric positive-definite block-tridiagonal ``H`` (see
-    :func:`to_banded`) by banded Cholesky, O(T n^3). Returns ``x`` shaped like ``g`` (T, n)."""
-    T, n, _ = D.shape
-    ab = to_banded(D, O)
-    factor = cholesky_banded(ab, lower=True, check_finite=False)
-    x = cho_solve_banded((factor, True), g.reshape(-1), check_finite=False)
-    return x.reshape(T, n)
+    # gradient of the linear terms
+    g[:-1, _BG] += gm[:, 3:6]
+    g[:-1, _V] -= wr_v
+    g[1:, _V] += wr_v
+    g[:, _V] += pb.w_vprior[:, None] * st.velocity
+    wr_b = pb.w_bg_walk[:, None] * res["bg_walk"]
+    g[:-1, _BG] -= wr_b
+    g[1:, _BG] += wr_b
+    g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
+    # (T, 9 (KD + 1)) C order is the (KD + 1, 9 T) Fortran-ordered band LAPACK reads
+    panel = np.take(src, _GATHER, axis=1)
+    return NormalEquations(band=panel.reshape(T * BLOCK, KD + 1).T, grad=g)
 
 
 def _retract(st: SmootherState, dx: np.ndarray, step: float) -> SmootherState:
-    dq = quat.from_rotvec(step * dx[:, _TH])
+    q = _qmul(st.quat, _qexp(step * dx[:, _TH]))
+    q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
     return SmootherState(
-        quat=quat.normalize(quat.multiply(st.quat, dq)),
+        quat=q,
         velocity=st.velocity + step * dx[:, _V],
         gyro_bias=st.gyro_bias + step * dx[:, _BG],
     )
@@ -539,11 +678,17 @@ class Smoother:
             qi = np.asarray(integrate(samples, q0), dtype=np.float64)
         else:
             qi = quat.normalize(np.asarray(q_init, dtype=np.float64))
+        if qi.shape != (T, 4) or not np.isfinite(qi).all():
+            raise DataError("q_init", f"initial trajectory must be ({T}, 4) finite, got "
+                            f"{qi.shape}")
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
-        self.cost_history: list[float] = [_cost(self._pb, self.state, self.params)]
+        self._res = _residuals(self._pb, self.state)  # residuals of self.state
+        self.cost_history: list[float] = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
+        #: wall seconds spent so far in assembly, factorisation + solve, and line search
+        self.timings: dict[str, float] = {"assembly": 0.0, "solve": 0.0, "line_search": 0.0}
 
     @property
     def trajectory(self) -> np.ndarray:
@@ -553,24 +698,34 @@ class Smoother:
     def step(self) -> float:
         """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
         p = self.params
-        D, O, g = _normal_equations(self._pb, self.state, p)
+        t0 = time.perf_counter()
+        ne = _normal_equations(self._pb, self.state, p, self._res)
+        t1 = time.perf_counter()
         try:
-            dx = solve_block_tridiagonal(D, O, -g)
+            dx = ne.solve(-ne.grad, overwrite=True)
         except LinAlgError as err:  # pragma: no cover - the priors keep H positive definite
             raise EstimationError(
                 f"smoother: normal equations not positive definite ({err})") from err
+        t2 = time.perf_counter()
+        self.timings["assembly"] += t1 - t0
+        self.timings["solve"] += t2 - t1
         c0 = self.cost_history[-1]
         step = 1.0
-        for _ in range(8):
-            trial = _retract(self.state, dx, step)
-            c = _cost(self._pb, trial, p)
-            if np.isfinite(c) and c <= c0:
-                break
-            step *= 0.5
-        else:
-            self.converged = True
-            return c0
+        try:
+            for _ in range(8):
+                trial = _retract(self.state, dx, step)
+                res = _residuals(self._pb, trial)
+                c = _cost(self._pb, trial, p, res)
+                if np.isfinite(c) and c <= c0:
+                    break
+                step *= 0.5
+            else:
+                self.converged = True
+                return c0
+        finally:
+            self.timings["line_search"] += time.perf_counter() - t2
         self.state = trial
+        self._res = res
         self.iterations += 1
         self.cost_history.append(c)
         if (c0 - c) <= p.tol * max(c0, 1e-300):

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import smoother_reference as reference
 from motion_fixtures import make_motion, tilt_error_deg
 
 from core import quaternion as quat
@@ -15,6 +16,7 @@ from core.initial import initial_orientation
 from core.integration import integrate
 from core.smoother import (
     BLOCK,
+    KD,
     OrientationPriors,
     Smoother,
     SmootherParams,
@@ -25,42 +27,7 @@ from core.smoother import (
     _residuals,
     _retract,
     smooth,
-    solve_block_tridiagonal,
-    to_banded,
 )
-
-
-def _random_block_tridiagonal(rng: np.random.Generator, T: int, n: int):
-    D = rng.normal(size=(T, n, n))
-    D = D @ np.swapaxes(D, 1, 2) + 3 * n * np.eye(n)
-    O = rng.normal(size=(T - 1, n, n))
-    H = np.zeros((T * n, T * n))
-    for t in range(T):
-        H[t * n:(t + 1) * n, t * n:(t + 1) * n] = D[t]
-    for t in range(T - 1):
-        H[(t + 1) * n:(t + 2) * n, t * n:(t + 1) * n] = O[t]
-        H[t * n:(t + 1) * n, (t + 1) * n:(t + 2) * n] = O[t].T
-    return D, O, H
-
-
-def test_banded_solve_matches_dense_solve() -> None:
-    rng = np.random.default_rng(0)
-    D, O, H = _random_block_tridiagonal(rng, T=7, n=BLOCK)
-    g = rng.normal(size=(7, BLOCK))
-    x = solve_block_tridiagonal(D, O, g)
-    np.testing.assert_allclose(x.reshape(-1), np.linalg.solve(H, g.reshape(-1)), rtol=1e-9,
-                               atol=1e-12)
-
-
-def test_banded_storage_is_linear_in_T() -> None:
-    """Structure, not timing: the matrix is stored as (2n, T n) bands (LAPACK lower form)."""
-    rng = np.random.default_rng(1)
-    for T in (3, 30):
-        D, O, H = _random_block_tridiagonal(rng, T=T, n=4)
-        ab = to_banded(D, O)
-        assert ab.shape == (8, 4 * T)
-        for d in range(8):
-            np.testing.assert_allclose(ab[d, : 4 * T - d], np.diagonal(H, offset=-d))
 
 
 def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
@@ -82,12 +49,39 @@ def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
 
 
 @pytest.mark.parametrize("priors", [False, True])
+def test_assembly_matches_previous_implementation(priors: bool) -> None:
+    """H and g assembled in the band equal the old per-term block assembly (all of H: so no
+    entry lies outside the band of width KD in the solver order)."""
+    pb, st, p = _small_problem(T=7, priors=priors)
+    p = dataclasses.replace(p, huber_k=1.0)  # some velocity residuals beyond Huber's k
+    ne = _normal_equations(pb, st, p)
+    D, O, g = reference.normal_equations(pb, st, p)
+    H = reference.dense(D, O)
+    assert ne.band.shape == (KD + 1, 7 * BLOCK)
+    np.testing.assert_allclose(ne.dense(), H, rtol=0, atol=1e-13 * np.abs(H).max())
+    np.testing.assert_allclose(ne.grad, g, rtol=0, atol=1e-13 * np.abs(g).max())
+    assert _cost(pb, st, p) == pytest.approx(reference.cost(pb, st, p), rel=1e-13)
+
+
+def test_banded_solve_matches_dense_solve() -> None:
+    pb, st, p = _small_problem(T=9, priors=True)
+    ne = _normal_equations(pb, st, p)
+    H = ne.dense()
+    rhs = np.random.default_rng(3).normal(size=(9, BLOCK))
+    x = ne.solve(rhs)
+    np.testing.assert_allclose(H @ x.reshape(-1), rhs.reshape(-1), rtol=0,
+                               atol=1e-8 * np.abs(rhs).max())
+    x_ref = reference.solve_block_tridiagonal(*reference.normal_equations(pb, st, p)[:2], rhs)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-6, atol=1e-9 * np.abs(x_ref).max())
+
+
+@pytest.mark.parametrize("priors", [False, True])
 def test_gradient_matches_finite_differences(priors: bool) -> None:
     pb, st, p = _small_problem(priors=priors)
     if priors:  # both Huber branches are exercised
         z = np.sqrt(np.sum(pb.prior_info * _residuals(pb, st)["prior"] ** 2, -1))
         assert (z < pb.prior_k).any() and (z > pb.prior_k).any(), z
-    _, _, g = _normal_equations(pb, st, p)
+    g = _normal_equations(pb, st, p).grad
     T = st.quat.shape[0]
     num = np.zeros((T, BLOCK))
     h = 1e-6
@@ -118,22 +112,35 @@ def test_gauss_newton_matrix_matches_hessian_at_zero_residual(priors: bool) -> N
     a_w = quat.rotate(m.truth[:-1], s.acc[:-1])
     v[1:] = np.cumsum(np.diff(s.ts)[:, None] * 9.80665 * (a_w - [0, 0, 1]), axis=0)
     st = SmootherState(m.truth.copy(), v, np.zeros((T, 3)))
-    D, O, g = _normal_equations(pb, st, p)
-    H = np.zeros((T * BLOCK, T * BLOCK))
-    ab = to_banded(D, O)
-    for d in range(2 * BLOCK):
-        idx = np.arange(T * BLOCK - d)
-        H[idx + d, idx] = ab[d, : T * BLOCK - d]
-        H[idx, idx + d] = ab[d, : T * BLOCK - d]
+    H = _normal_equations(pb, st, p).dense()
     h = 1e-5
     num = np.zeros_like(H)
     for j in range(T * BLOCK):
         dx = np.zeros(T * BLOCK)
         dx[j] = h
-        gp = _normal_equations(pb, _retract(st, dx.reshape(T, BLOCK), 1.0), p)[2]
-        gm = _normal_equations(pb, _retract(st, -dx.reshape(T, BLOCK), 1.0), p)[2]
+        gp = _normal_equations(pb, _retract(st, dx.reshape(T, BLOCK), 1.0), p).grad
+        gm = _normal_equations(pb, _retract(st, -dx.reshape(T, BLOCK), 1.0), p).grad
         num[:, j] = (gp - gm).reshape(-1) / (2 * h)
     np.testing.assert_allclose(H, num, rtol=1e-4, atol=1e-4 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("with_priors", [False, True])
+def test_same_result_as_previous_solver_on_synthetic_rig(with_priors: bool) -> None:
+    """The banded rewrite reproduces the old solve (issue 12: < 1e-6 rad)."""
+    from core.calibration import calibrate
+    from core.synthetic import make_rig
+
+    rig = make_rig(seed=3, duration_s=20.0, with_camera=False)
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    q0 = initial_orientation(samples)
+    pr = None
+    if with_priors:
+        index = np.arange(0, len(samples), 400)
+        pr = OrientationPriors(index, integrate(samples, q0)[index], np.full(index.size, 0.05))
+    new = Smoother(samples, q0, priors=pr).run()
+    old = reference.reference_smooth(samples, q0, priors=pr)
+    assert new.iterations >= 2
+    assert np.max(quat.angle_between(new.quat, old)) < 1e-6
 
 
 def _yaw_error_deg(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
