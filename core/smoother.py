@@ -67,6 +67,7 @@ from scipy.linalg.lapack import dpbtrf, dpbtrs
 from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
+from core.estimate_types import EstimateOptions, EstimateResult
 from core.so3 import hat, left_jacobian_inv, right_jacobian, right_jacobian_inv
 
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
@@ -755,13 +756,11 @@ def smooth(samples: ImuSamples, q0: np.ndarray, params: SmootherParams | None = 
     return Smoother(samples, q0, params).run()
 
 
-def run_estimator(samples: ImuSamples, q0: np.ndarray, options) -> object:
-    """Registry adapter (:mod:`core.estimators`): ``options`` is an ``EstimateOptions``;
-    ``iters`` / ``tol`` map to ``max_iterations`` / ``tol`` and ``extra`` holds
-    :class:`SmootherParams` fields. Returns an ``EstimateResult``."""
+def run_estimator(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
+                  ) -> EstimateResult:
+    """Registry adapter (:mod:`core.estimators`): ``iters`` / ``tol`` of ``options`` map to
+    ``max_iterations`` / ``tol`` and ``extra`` holds :class:`SmootherParams` fields."""
     import dataclasses
-
-    from core.estimators import EstimateResult
 
     names = {f.name for f in dataclasses.fields(SmootherParams)}
     changes: dict[str, object] = {}

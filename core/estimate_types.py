@@ -1,0 +1,70 @@
+"""The estimator registry's value types: options in, result out (no estimator code).
+
+They live below both :mod:`core.estimators` (the registry, which re-exports them) and the
+estimators it runs (e.g. :mod:`core.smoother`), so neither imports the other at module level.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+#: progress(iterations_done, iterations_total, current_cost)
+ProgressFn = Callable[[int, int, float], None]
+
+
+@dataclass(frozen=True)
+class EstimateOptions:
+    """Options passed to an estimator's run function (None = the method's own default).
+
+    Attributes:
+        iters: maximum number of iterations (iterative methods only).
+        lr: learning rate alpha of projected gradient descent (unitless step on the sphere).
+        tol: stop when the relative cost decrease per iteration falls below ``tol``;
+            0 runs all ``iters`` iterations.
+        progress: called after each block of iterations as ``progress(done, total, cost)``.
+        extra: method-specific options (e.g. cost weights), passed through unchanged.
+    """
+
+    iters: int | None = None
+    lr: float | None = None
+    tol: float | None = None
+    progress: ProgressFn | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """What an estimator returns.
+
+    Attributes:
+        method: registry name.
+        ts: (N,) the input's own timestamps, seconds.
+        quat: (N, 4) wxyz body -> world, one row per IMU sample, unit norm.
+        iterations: iterations run (0 for non-iterative methods).
+        final_cost: cost of the returned trajectory (NaN if the method has no cost).
+        cost_history: (iterations + 1,) total cost of the initial estimate and after each
+            iteration (empty for methods without a cost).
+        term_history: per-term weighted cost history, name -> (iterations + 1,).
+        seconds: wall time of the whole estimate (set by :func:`estimate`).
+        compile_seconds: JIT compilation time (0 if none).
+        optimize_seconds: time of the iterations alone (or of the whole method if not
+            iterative).
+        info: method-specific facts (configuration used, divergence, ...), JSON-friendly.
+    """
+
+    method: str
+    ts: np.ndarray
+    quat: np.ndarray
+    iterations: int = 0
+    final_cost: float = math.nan
+    cost_history: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    term_history: dict[str, np.ndarray] = field(default_factory=dict)
+    seconds: float = 0.0
+    compile_seconds: float = 0.0
+    optimize_seconds: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
