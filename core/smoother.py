@@ -500,107 +500,101 @@ class NormalEquations:
         return H[np.ix_(perm, perm)]
 
 
-def _segments() -> tuple[dict[str, int], int, np.ndarray]:
-    """Layout of the per-sample source rows the assembly writes (t-major, contiguous), and the
-    gather index that turns them into the band: ``panel[t, p, d] = src[t, IDX[p, d]]`` with
-    ``panel`` (T, 9, KD + 1) the memory of the Fortran-ordered (KD + 1, 9 T) band.
-
-    Segments (row-major 3 x 3 unless noted): ``Dth`` H[th_t, th_t]; ``Dbg`` H[bg_t, bg_t];
-    ``dv`` (1) the scalar of H[v_t, v_t] = dv I; ``Dthv`` H[th_t, v_t]; ``M`` (9 x 9) the motion
-    residual's J^T w J over (th_t, bg_t, th_t+1), which holds H[bg_t, th_t] and the motion parts
-    of H[th_t+1, th_t] and H[th_t+1, bg_t]; ``Ovth`` H[v_t+1, th_t]; ``Ovv`` / ``Obb`` (1) the
-    scalars of H[v_t+1, v_t] and H[bg_t+1, bg_t]. Column 0 is zero (band entries outside the
-    sparsity pattern)."""
-    sizes = {"zero": 1, "Dth": 9, "Dbg": 9, "dv": 1, "Dthv": 9, "M": 81, "Ovth": 9, "Ovv": 1,
-             "Obb": 1}
-    off: dict[str, int] = {}
-    k = 0
-    for name, size in sizes.items():
-        off[name] = k
-        k += size
-    idx = np.zeros((BLOCK, KD + 1), dtype=np.intp)
-
-    def put(seg: str, d0: int, p_row: int, p_col: int, width: int = 3, lower: bool = False,
-            m_row: int = 0, m_col: int = 0) -> None:
-        # entry (i, j): H[row p_row + i (+ next sample if d0 >= 9), column p_col + j]
-        for i in range(3):
-            for j in range(3):
-                if lower and i < j:
-                    continue
-                src = off[seg] + (m_row + i) * width + m_col + j
-                idx[p_col + j, d0 + p_row + i - p_col - j] = src
-
-    def put_diag(seg: str, d0: int, p: int) -> None:
-        for j in range(3):
-            idx[p + j, d0] = off[seg]
-
-    put("Dth", 0, _PTH, _PTH, lower=True)
-    put("Dbg", 0, _PBG, _PBG, lower=True)
-    put_diag("dv", 0, _PV)
-    put("Dthv", 0, _PTH, _PV)
-    put("M", 0, _PBG, _PTH, width=9, m_row=3, m_col=0)  # H[bg_t, th_t]
-    put("M", BLOCK, _PTH, _PTH, width=9, m_row=6, m_col=0)  # H[th_t+1, th_t]
-    put("M", BLOCK, _PTH, _PBG, width=9, m_row=6, m_col=3)  # H[th_t+1, bg_t]
-    put("Ovth", BLOCK, _PV, _PTH)
-    put_diag("Ovv", BLOCK, _PV)
-    put_diag("Obb", BLOCK, _PBG)
-    return off, k, idx.reshape(-1)
+def _band_view(panel: np.ndarray, d0: int, p_col: int, n: int) -> np.ndarray:
+    """(n, 3, 3) view ``V`` of the band with ``V[t, j, i] = H[row p_col + j + d0 + i - j...]``:
+    entry (i, j) of a 3 x 3 sub-block whose (0, 0) lies in band ``d0`` at solver column
+    ``p_col`` of sample t lands in band ``d0 + i - j`` of column ``p_col + j``; so ``V`` is
+    the sub-block *transposed* (axes: column j, row i). Only for blocks with
+    ``1 <= d0 - 2`` and ``d0 + 2 <= KD`` (no entry outside the band)."""
+    w = KD + 1
+    base = panel[:n].reshape(n, BLOCK * w)[:, p_col * w + d0:]
+    st = panel.strides[0], (w - 1) * panel.strides[2], panel.strides[2]
+    return np.lib.stride_tricks.as_strided(base, shape=(n, 3, 3), strides=st, writeable=True)
 
 
-_SEG, _NSRC, _GATHER = _segments()
+def _put_lower(panel: np.ndarray, block: np.ndarray, p: int) -> None:
+    """Write the lower triangle of diagonal sub-blocks ``block`` (T, 3, 3) at solver
+    positions p..p+2 (band ``i - j`` of column ``p + j``)."""
+    for j in range(3):
+        panel[:, p + j, 0:3 - j] = block[:, j:, j]
+
+
+#: steps per chunk of the assembly (its temporaries stay in the CPU caches)
+_CHUNK = 4096
+
+
+def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
+                    q: np.ndarray, a: int, b: int, panel: np.ndarray, Dth: np.ndarray,
+                    Dbg: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Add the motion and velocity residuals of steps ``a..b-1`` (t -> t+1): their blocks off
+    the diagonal go straight into ``panel``, the diagonal ones into ``Dth`` / ``Dbg`` (T, 3, 3),
+    the gradient into ``g``. Returns the velocity residuals' IRLS information (b - a,)."""
+    sl = slice(a, b)
+    n = b - a
+    sub = panel[a:b]
+    # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
+    # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
+    r_m, phi = res["motion"][sl], res["phi"][sl]
+    jl_inv = left_jacobian_inv(r_m)
+    J0 = np.matmul(jl_inv, _qmat(_qexp(-phi)))  # = -dr/dth_t
+    Jb = np.matmul(jl_inv, right_jacobian(phi))
+    Jb *= pb.tau[sl, None, None]
+    J1 = right_jacobian_inv(r_m)
+    wm = pb.w_motion[sl, None, None]
+    wJ0, wJb, wJ1 = J0 * wm, Jb * wm, J1 * wm
+    J0T, JbT = np.swapaxes(J0, 1, 2), np.swapaxes(Jb, 1, 2)
+    # blocks off the diagonal, through band views V = H[row, col]^T = J_col^T w J_row
+    # (J_th_t = -J0)
+    np.negative(np.matmul(J0T, wJb), out=_band_view(sub, _PBG - _PTH, _PTH, n))  # H[bg, th]
+    np.negative(np.matmul(J0T, wJ1), out=_band_view(sub, BLOCK, _PTH, n))  # H[th', th]
+    np.copyto(_band_view(sub, BLOCK + _PTH - _PBG, _PBG, n), np.matmul(JbT, wJ1))  # H[th', bg]
+    Dth[a:b] += np.matmul(J0T, wJ0)
+    Dth[a + 1:b + 1] += np.matmul(np.swapaxes(J1, 1, 2), wJ1)
+    Dbg[a:b] += np.matmul(JbT, wJb)
+    g[a:b, _TH] -= np.einsum("tki,tk->ti", wJ0, r_m)
+    g[a + 1:b + 1, _TH] += np.einsum("tki,tk->ti", wJ1, r_m)
+    g[a:b, _BG] += np.einsum("tki,tk->ti", wJb, r_m)
+
+    # velocity r = v_{t+1} - v_t - tau g0 (R_t a_t - e3) (Huber via IRLS):
+    # dr/dth_t = tau g0 R_t [a]x = A, dr/dv_t = -I, dr/dv_{t+1} = I;
+    # A^T A = (tau g0)^2 [a]x^T [a]x = (tau g0)^2 (|a|^2 I - a a^T) (R drops out)
+    r_v = res["vel"][sl]
+    w_v = pb.w_vel[sl] * _huber_weights(pb.w_vel[sl] * _sq(r_v), p.huber_k)
+    s = pb.tau[sl] * G0
+    wA = np.matmul(_qmat(q[sl]), pb.acc_hat[sl])
+    wA *= (s * w_v)[:, None, None]
+    np.copyto(_band_view(sub, BLOCK + _PV - _PTH, _PTH, n), np.swapaxes(wA, 1, 2))  # H[v',th]
+    np.negative(wA, out=_band_view(sub, _PTH - _PV, _PV, n))  # H[th_t, v_t] = -w A^T
+    Dth[a:b] += pb.acc_cross2[sl] * (w_v * s * s)[:, None, None]
+    wr_v = w_v[:, None] * r_v
+    g[a:b, _TH] += np.einsum("tki,tk->ti", wA, r_v)
+    g[a:b, _V] -= wr_v
+    g[a + 1:b + 1, _V] += wr_v
+    return w_v
 
 
 def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
                       res: dict[str, np.ndarray] | None = None) -> NormalEquations:
     """Assemble the Gauss-Newton system at ``st`` straight into the banded layout.
 
-    Every sub-block is computed for all samples at once into one t-major source array, which
-    a single gather turns into the band. ``res`` are the residuals of ``st`` if already
+    Every sub-block is computed for a chunk of samples at once (batched 3 x 3 products) and
+    written through a strided view of the band (``panel[t, p, d] = band[d, 9 t + p]``, the
+    memory of the Fortran-ordered band). ``res`` are the residuals of ``st`` if already
     computed (the line search's)."""
     T = st.quat.shape[0]
     res = _residuals(pb, st) if res is None else res
-    src = np.zeros((T, _NSRC))
+    panel = np.zeros((T, BLOCK, KD + 1))
+    Dth = np.zeros((T, 3, 3))
+    Dbg = np.zeros((T, 3, 3))
+    g = np.zeros((T, BLOCK))
+    w_v = np.empty(T - 1)
+    for a in range(0, T - 1, _CHUNK):
+        b = min(a + _CHUNK, T - 1)
+        w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, panel, Dth, Dbg, g)
 
-    def seg(name: str, rows: int = 3, cols: int = 3, n: int = T) -> np.ndarray:
-        o = _SEG[name]
-        return src[:n, o:o + rows * cols].reshape(n, rows, cols)
-
-    # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
-    # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r); Jm = [J_th_t | J_bg_t | J_th_t+1]
-    r_m, phi = res["motion"], res["phi"]
-    jl_inv = left_jacobian_inv(r_m)
-    Jm = np.empty((T - 1, 3, 9))
-    Jm[:, :, 0:3] = np.matmul(jl_inv, -np.swapaxes(_qmat(_qexp(phi)), 1, 2))
-    Jm[:, :, 3:6] = np.matmul(jl_inv, right_jacobian(phi)) * pb.tau[:, None, None]
-    Jm[:, :, 6:9] = right_jacobian_inv(r_m)
-    wJ = Jm * pb.w_motion[:, None, None]
-    M = seg("M", 9, 9, T - 1)
-    np.matmul(np.swapaxes(Jm, 1, 2), wJ, out=M)  # J^T w J
-    gm = np.einsum("tki,tk->ti", wJ, r_m)  # (T-1, 9) J^T w r
-
-    # velocity r = v_{t+1} - v_t - tau g0 (R_t a_t - e3) (Huber via IRLS):
-    # dr/dth_t = tau g0 R_t [a]x = A, dr/dv_t = -I, dr/dv_{t+1} = I;
-    # A^T A = (tau g0)^2 [a]x^T [a]x = (tau g0)^2 (|a|^2 I - a a^T) (R drops out)
-    r_v = res["vel"]
-    w_v = pb.w_vel * _huber_weights(pb.w_vel * _sq(r_v), p.huber_k)
-    s = pb.tau * G0
-    A = np.matmul(_qmat(st.quat[:-1]), pb.acc_hat) * s[:, None, None]
-    Ovth = seg("Ovth", n=T - 1)
-    np.multiply(A, w_v[:, None, None], out=Ovth)  # H[v_t+1, th_t] = w A
-    np.negative(np.swapaxes(Ovth, 1, 2), out=seg("Dthv", n=T - 1))  # H[th_t, v_t] = -w A^T
-    wss = w_v * s * s
-    wr_v = w_v[:, None] * r_v
-
-    Dth = seg("Dth")
-    Dth[:-1] = M[:, 0:3, 0:3]
-    Dth[:-1] += pb.acc_cross2 * wss[:, None, None]
-    Dth[1:] += M[:, 6:9, 6:9]
     if pb.use_gauge:  # heading gauge on sample 0
         u = pb.yaw_axis0
         Dth[0] += np.outer(u, u) / p.yaw_prior_std**2
-    g = np.zeros((T, BLOCK))
-    g[:-1, _TH] = gm[:, 0:3] + np.einsum("tki,tk->ti", A, wr_v)
-    g[1:, _TH] += gm[:, 6:9]
     if pb.prior_index.size:  # absolute-orientation priors r = Log(target^-1 q_i), Huber
         r_p = res["prior"]
         info = pb.prior_info * _huber_weights(np.sum(pb.prior_info * r_p**2, -1),
@@ -608,32 +602,28 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
         J = right_jacobian_inv(r_p)
         np.add.at(g[:, _TH], pb.prior_index, np.einsum("kmi,km->ki", J, info * r_p))
         np.add.at(Dth, pb.prior_index, np.einsum("kmi,km,kmj->kij", J, info, J))
-    Dbg = seg("Dbg")
-    Dbg[:-1] = M[:, 3:6, 3:6]
     walk = np.zeros(T)
     walk[:-1] += pb.w_bg_walk
     walk[1:] += pb.w_bg_walk
     walk[0] += 1.0 / p.gyro_bias_std**2  # prior on the initial bias
     for k in range(3):
         Dbg[:, k, k] += walk
-    dv = src[:, _SEG["dv"]]
-    dv[:] = pb.w_vprior
+    _put_lower(panel, Dth, _PTH)
+    _put_lower(panel, Dbg, _PBG)
+    dv = pb.w_vprior.copy()
     dv[:-1] += w_v
     dv[1:] += w_v
-    src[:-1, _SEG["Ovv"]] = -w_v
-    src[:-1, _SEG["Obb"]] = -pb.w_bg_walk
+    panel[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
+    panel[:-1, _PV:_PV + 3, BLOCK] = -w_v[:, None]  # H[v_t+1, v_t] = -w I
+    panel[:-1, _PBG:_PBG + 3, BLOCK] = -pb.w_bg_walk[:, None]  # H[bg_t+1, bg_t]
 
-    # gradient of the linear terms
-    g[:-1, _BG] += gm[:, 3:6]
-    g[:-1, _V] -= wr_v
-    g[1:, _V] += wr_v
+    # gradient of the priors and the bias walk
     g[:, _V] += pb.w_vprior[:, None] * st.velocity
     wr_b = pb.w_bg_walk[:, None] * res["bg_walk"]
     g[:-1, _BG] -= wr_b
     g[1:, _BG] += wr_b
     g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
-    # (T, 9 (KD + 1)) C order is the (KD + 1, 9 T) Fortran-ordered band LAPACK reads
-    panel = np.take(src, _GATHER, axis=1)
+    # (T 9, KD + 1) C order is the (KD + 1, 9 T) Fortran-ordered band LAPACK reads
     return NormalEquations(band=panel.reshape(T * BLOCK, KD + 1).T, grad=g)
 
 

@@ -48,10 +48,14 @@ def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
     return _build_problem(samples, q0, p, pr), st, p
 
 
-@pytest.mark.parametrize("priors", [False, True])
-def test_assembly_matches_previous_implementation(priors: bool) -> None:
+@pytest.mark.parametrize("priors,chunk", [(False, 4096), (True, 4096), (True, 2)])
+def test_assembly_matches_previous_implementation(priors: bool, chunk: int,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     """H and g assembled in the band equal the old per-term block assembly (all of H: so no
-    entry lies outside the band of width KD in the solver order)."""
+    entry lies outside the band of width KD in the solver order), also across chunks."""
+    import core.smoother
+
+    monkeypatch.setattr(core.smoother, "_CHUNK", chunk)
     pb, st, p = _small_problem(T=7, priors=priors)
     p = dataclasses.replace(p, huber_k=1.0)  # some velocity residuals beyond Huber's k
     ne = _normal_equations(pb, st, p)
