@@ -36,7 +36,8 @@ class EstimateOptions:
 
     Attributes:
         iters: maximum number of iterations (iterative methods only).
-        lr: learning rate alpha of projected gradient descent (unitless step on the sphere).
+        learning_rate: step size of projected gradient descent (unitless step on the
+            sphere; :attr:`core.optimizer.PGDConfig.learning_rate`).
         tol: stop when the relative cost decrease per iteration falls below ``tol``;
             0 runs all ``iters`` iterations.
         progress: called after each block of iterations as ``progress(done, total, cost)``.
@@ -44,7 +45,7 @@ class EstimateOptions:
     """
 
     iters: int | None = None
-    lr: float | None = None
+    learning_rate: float | None = None
     tol: float | None = None
     progress: ProgressFn | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
@@ -166,7 +167,7 @@ def estimate(
     *,
     q0: np.ndarray | None = None,
     iters: int | None = None,
-    lr: float | None = None,
+    learning_rate: float | None = None,
     tol: float | None = None,
     progress: ProgressFn | None = None,
     **extra: Any,
@@ -178,7 +179,7 @@ def estimate(
         method: a key of :data:`ESTIMATORS`.
         q0: (4,) fixed initial orientation wxyz body -> world; default: tilt from the
             accelerometer over the static start, yaw 0 (:func:`core.initial.initial_orientation`).
-        iters, lr, tol, progress: see :class:`EstimateOptions` (None = method default).
+        iters, learning_rate, tol, progress: see :class:`EstimateOptions` (None = method default).
         **extra: method-specific options.
 
     Returns:
@@ -201,7 +202,8 @@ def estimate(
     if q0.shape != (4,) or not np.all(np.isfinite(q0)) or np.linalg.norm(q0) == 0:
         raise DataError("q0", f"initial orientation must be a finite (4,) quaternion, got {q0}")
     q0 = q0 / np.linalg.norm(q0)
-    options = EstimateOptions(iters=iters, lr=lr, tol=tol, progress=progress, extra=dict(extra))
+    options = EstimateOptions(iters=iters, learning_rate=learning_rate, tol=tol,
+                              progress=progress, extra=dict(extra))
     res = spec.run(samples, q0, options)
     quat = np.asarray(res.quat, dtype=np.float64)
     if quat.shape != (len(samples), 4) or not np.all(np.isfinite(quat)):
@@ -240,17 +242,23 @@ def _run_integrate(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
 def _run_pgd(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions) -> EstimateResult:
     """Projected gradient descent on the seed's cost (equal weights by default).
 
-    ``iters``/``lr``/``tol`` map to :class:`core.optimizer.PGDConfig`'s ``iterations``,
-    ``learning_rate`` and ``tol``; ``extra`` may set any other ``PGDConfig`` field (e.g.
-    ``gravity_weight``).
+    ``iters``/``learning_rate``/``tol`` map to :class:`core.optimizer.PGDConfig`'s
+    ``iterations``, ``learning_rate`` and ``tol``; ``extra`` may set any other ``PGDConfig``
+    field (e.g. ``gravity_weight``). Without an explicit ``chunk``, a command fuses
+    :func:`_command_chunk` iterations per call (it has no stop button or step-size slider to
+    answer between chunks; only the progress callback runs there).
+
+    The result's ``cost_history`` / ``term_history`` hold the optimizer's kept records
+    (:class:`core.cost_history.CostHistory`: every iteration up to ``history_limit // 2``,
+    then decimated); ``info["cost_history_iterations"]`` gives each entry's iteration.
     """
     import dataclasses
 
     from core.optimizer import PGDConfig, PGDOptimizer
 
     names = {f.name for f in dataclasses.fields(PGDConfig)}
-    changes: dict[str, Any] = {}
-    for key, value in (("iterations", options.iters), ("learning_rate", options.lr),
+    changes: dict[str, Any] = {"chunk": _command_chunk(len(samples))}
+    for key, value in (("iterations", options.iters), ("learning_rate", options.learning_rate),
                        ("tol", options.tol)):
         if value is not None:
             changes[key] = value
@@ -273,23 +281,38 @@ def _run_pgd(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions) -> E
 
     opt = PGDOptimizer(samples, q0, config, progress=callback)
     opt.run()
-    records = opt.cost_history
+    trajectory, records = opt.snapshot()
     hist = np.array([r.total for r in records], dtype=np.float64)
     terms = {name: np.array([r.terms[name] for r in records], dtype=np.float64)
              for name in (records[0].terms if records else {})}
     return EstimateResult(
         method="pgd",
         ts=np.asarray(samples.ts),
-        quat=opt.trajectory,
-        iterations=int(opt.iteration),
+        quat=trajectory,
+        iterations=int(records[-1].iteration) if records else 0,
         final_cost=float(hist[-1]) if hist.size else math.nan,
         cost_history=hist,
         term_history=terms,
         compile_seconds=float(opt.compile_seconds),
         optimize_seconds=float(opt.optimize_seconds),
         info={"config": dataclasses.asdict(config), "status": opt.status,
-              "converged": bool(opt.converged), "diverged": bool(opt.diverged)},
+              "converged": bool(opt.converged), "diverged": bool(opt.diverged),
+              "cost_history_iterations": [int(r.iteration) for r in records]},
     )
+
+
+#: PGD iterations fused per call by a command, by recording length: about 50 ms per call at
+#: ~40 ns per sample and iteration (measured: 0.2 ms/iteration at T = 5645, 21 ms at 500k), so
+#: the per-call cost (dispatch, cost-row transfer, records, progress) is amortised and the
+#: progress bar still moves several times a second.
+_COMMAND_CHUNKS = (10, 20, 50, 100, 200)
+
+
+def _command_chunk(n_samples: int) -> int:
+    """Chunk size for a non-interactive PGD run of ``n_samples`` samples (one of
+    :data:`_COMMAND_CHUNKS`, so few executables are compiled)."""
+    target = 0.05 / (40e-9 * max(n_samples, 1))
+    return max([c for c in _COMMAND_CHUNKS if c <= target], default=_COMMAND_CHUNKS[0])
 
 
 register(EstimatorSpec(

@@ -1,6 +1,6 @@
 """Step-wise projected gradient descent (PGD) on the seed cost.
 
-``q <- normalise(q - alpha * grad c(q))`` for q_1..q_{N-1} (q_0 fixed), started from plain
+``q <- normalise(q - learning_rate * grad c(q))`` for q_1..q_{N-1} (q_0 fixed), started from plain
 gyro integration. Iterations are fused: one jitted call (``jax.lax.fori_loop``) runs up to
 ``chunk`` iterations; the learning rate, the number of iterations of the call and the term
 weights are *traced* arguments, so changing them never recompiles. The compiled executable is
@@ -10,7 +10,10 @@ The object is driven step-wise (the app runs :meth:`PGDOptimizer.run` in a worke
 reads :attr:`PGDOptimizer.cost_history` / :attr:`PGDOptimizer.trajectory` from another; reads
 are consistent snapshots taken under a lock). Cost records are per iteration: record ``k``
 holds the cost of the estimate after ``k`` updates (record 0 = the initial estimate), so the
-last record is always the cost of :attr:`PGDOptimizer.trajectory`.
+last record is always the cost of :attr:`PGDOptimizer.trajectory`. The history is bounded
+(:class:`core.cost_history.CostHistory`, ``PGDConfig.history_limit`` records): the first half
+verbatim, then evenly decimated, the latest always kept, so a run of 10^6 iterations stays flat
+in memory.
 
 Divergence: if a cost is NaN/inf or exceeds ``divergence_factor`` times the best cost seen, the
 run stops, the best (finite) estimate so far is restored by re-running its chunk up to it (the
@@ -23,7 +26,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Literal
@@ -34,6 +37,7 @@ import numpy as np
 
 from core import quaternion as quat
 from core.cost import CostInputs, SeedCost, pack, prepare_inputs
+from core.cost_history import DEFAULT_HISTORY_LIMIT, CostHistory, CostRecord
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
 from core.integration import integrate
@@ -44,8 +48,10 @@ class PGDConfig:
     """Parameters of projected gradient descent.
 
     Attributes:
-        learning_rate: step size alpha (cost units per quaternion unit; default 0.02 — the
-            seed cost converges for 0.01-0.03 on the course sets; see docs/estimation.md).
+        learning_rate: step size of ``q <- normalise(q - learning_rate * grad)`` (cost
+            units per quaternion unit; default 0.02 — the seed cost converges for 0.01-0.03
+            on the course sets; see docs/estimation.md). The one name for it in every layer
+            (the CLI's ``--learning-rate``, short ``--lr``).
         iterations: iterations of :meth:`PGDOptimizer.run` without an argument (default 200).
         tol: stop when the relative cost decrease of one iteration, ``(c_{k-1} - c_k) /
             c_{k-1}``, is in ``[0, tol)``; 0 runs all iterations (default 0).
@@ -64,6 +70,10 @@ class PGDConfig:
             results are identical. Measured on a quiet machine at T = 500k, one pass
             (21 ms/iteration) beats blocks of 65536 (30 ms), so the default 2**22 only blocks
             recordings beyond ~4M samples, to bound the working set.
+        history_limit: most cost records kept (default 4096, about 2 MB): iterations
+            ``0 .. history_limit // 2 - 1`` verbatim, then every ``stride``-th with the
+            stride doubling as the run grows, and always the latest
+            (:class:`core.cost_history.CostHistory`).
     """
 
     learning_rate: float = 0.02
@@ -76,6 +86,7 @@ class PGDConfig:
     divergence_factor: float = 2.0
     dtype: str = "float32"
     block: int = 1 << 22
+    history_limit: int = DEFAULT_HISTORY_LIMIT
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
@@ -91,26 +102,10 @@ class PGDConfig:
             raise ValueError(f"divergence_factor must be > 1, got {self.divergence_factor}")
         if self.block < 16:
             raise ValueError(f"block must be >= 16, got {self.block}")
+        if self.history_limit < 4:
+            raise ValueError(f"history_limit must be >= 4, got {self.history_limit}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
-
-
-@dataclass(frozen=True)
-class CostRecord:
-    """Cost of the estimate after ``iteration`` updates.
-
-    Attributes:
-        iteration: number of PGD updates applied (0 = initial estimate).
-        total: weighted total cost.
-        terms: weighted value of each term by name (e.g. ``{"motion": ..., "gravity": ...}``).
-        learning_rate: the step size of the update that produced this estimate (for record 0,
-            the configured one).
-    """
-
-    iteration: int
-    total: float
-    terms: Mapping[str, float]
-    learning_rate: float
 
 
 ProgressCallback = Callable[[int, float], None]
@@ -282,7 +277,8 @@ class PGDOptimizer:
         self._step_lock = threading.Lock()  # serialises stepping (one chunk at a time)
         self._stop = threading.Event()
         self._state = jnp.asarray(state, dtype=dtype)  # padded (4, N+1 [+ block padding])
-        self._records: list[CostRecord] = []
+        self._history = CostHistory(self.config.history_limit)
+        self._best_record: CostRecord | None = None  # record of the best iterate so far
         self._lr = float(self.config.learning_rate)
         self._best = math.inf  # lowest total cost so far, its iteration, and the chunk start
         self._best_iter = 0  # (state, iteration, learning rate) it is reproduced from
@@ -318,9 +314,10 @@ class PGDOptimizer:
             self.compile_seconds = time.perf_counter() - t0
             _, hist = self._compiled(*args)
             vals = np.asarray(hist[0], dtype=np.float64)
+            first = self._record(0, vals, self._lr)
             with self._lock:
-                self._records.append(self._record(0, vals, self._lr))
-                self._best = self._records[0].total
+                self._history.append(first)
+                self._best, self._best_record = first.total, first
                 self._best_iter, self._best_anchor = 0, (self._state, 0, self._lr)
                 self.status = "ready"
 
@@ -331,10 +328,19 @@ class PGDOptimizer:
         increase it)."""
         return self._tracer.count if self._tracer is not None else 0
 
-    def _record(self, iteration: int, vals: np.ndarray, lr: float) -> CostRecord:
+    def _record(self, iteration: int, vals: Any, lr: float) -> CostRecord:
         terms = MappingProxyType({name: float(v) for name, v in zip(self.cost.names, vals,
                                                                     strict=True)})
-        return CostRecord(iteration, float(np.sum(vals)), terms, lr)
+        return CostRecord(iteration, float(sum(terms.values())), terms, lr)
+
+    def _chunk_records(self, start: int, hist: np.ndarray, stop: int, lr: float
+                       ) -> list[CostRecord]:
+        """Records of iterations ``start+1 .. start+stop`` (rows 1..stop of ``hist``) that the
+        history keeps, and always the last one: the others are never built."""
+        keeps = self._history.keeps
+        wanted = [i for i in range(1, stop) if keeps(start + i)] + ([stop] if stop > 0 else [])
+        rows = hist[wanted].tolist()
+        return [self._record(start + i, row, lr) for i, row in zip(wanted, rows, strict=True)]
 
     def _call(self, Q: Any, lr: float, n_iter: int) -> tuple[Any, np.ndarray]:
         t0 = time.perf_counter()
@@ -364,8 +370,9 @@ class PGDOptimizer:
 
     def _step_chunk(self, k: int) -> int:
         with self._lock:
-            Q0, lr, start = self._state, self._lr, self._records[-1].iteration
-            prev_total = self._records[-1].total
+            last = self._history.latest
+            assert last is not None  # compile() recorded iteration 0
+            Q0, lr, start, prev_total = self._state, self._lr, last.iteration, last.total
         Qn, hist = self._call(Q0, lr, k)
         totals = hist[1 : k + 1].sum(axis=1)
         best = np.minimum.accumulate(np.concatenate([[self._best], totals]))[:-1]
@@ -384,45 +391,51 @@ class PGDOptimizer:
                 b, anchor = self._best_iter, self._best_anchor
             Qa, ia, lra = anchor
             Qn = self._call(Qa, lra, b - ia)[0] if b > ia else Qa
-            kept = [self._record(start + i, hist[i], lr) for i in range(1, b - start + 1)]
+            kept = self._chunk_records(start, hist, b - start, lr) if b > start else []
             msg = (f"diverged at iteration {start + j + 1}: cost {value:.6g} > "
                    f"{self.config.divergence_factor:g} x best {best[j]:.6g} at learning rate "
                    f"{lr:g}; restored the best estimate (iteration {b}). Lower the learning "
                    f"rate.")
             with self._lock:
                 self._state = Qn
-                del self._records[b + 1 :]  # records[i].iteration == i
-                self._records.extend(kept)
+                self._history.truncate(b)
+                for r in kept:
+                    self._history.append(r)
+                latest = self._history.latest
+                if (latest is None or latest.iteration < b) and self._best_record is not None:
+                    self._history.append(self._best_record)  # its record was decimated away
                 self.diverged, self.converged, self.status = True, False, msg
-                it = self._records[-1].iteration
+                latest = self._history.latest
         else:
-            new = [self._record(start + i, hist[i], lr) for i in range(1, k + 1)]
             converged = False
             if self.config.tol > 0:
-                last = prev_total
-                for r in new:
-                    dec = (last - r.total) / last if last > 0 else 0.0
+                last_total = prev_total
+                for value in totals.tolist():
+                    dec = (last_total - value) / last_total if last_total > 0 else 0.0
                     if 0 <= dec < self.config.tol:
                         converged = True
                         break
-                    last = r.total
+                    last_total = value
+            new = self._chunk_records(start, hist, k, lr)
             i_best = int(np.argmin(totals))
             if totals[i_best] < self._best:
                 self._best, self._best_iter = float(totals[i_best]), start + 1 + i_best
                 self._best_anchor = (Q0, start, lr)
+                self._best_record = self._record(self._best_iter, hist[1 + i_best].tolist(), lr)
             with self._lock:
                 self._state = Qn
-                self._records.extend(new)
+                for r in new:
+                    self._history.append(r)
                 self.diverged = False
                 self.converged = converged
-                it = self._records[-1].iteration
+                latest = self._history.latest
                 if converged:
-                    self.status = (f"converged at iteration {it} (relative decrease < "
-                                   f"{self.config.tol:g})")
+                    self.status = (f"converged at iteration {latest.iteration} (relative "
+                                   f"decrease < {self.config.tol:g})")
                 else:
-                    self.status = f"iteration {it}, cost {self._records[-1].total:.6g}"
+                    self.status = f"iteration {latest.iteration}, cost {latest.total:.6g}"
         if self.progress is not None:
-            self.progress(it, self._records[-1].total)
+            self.progress(latest.iteration, latest.total)
         return k
 
     def run(self, n: int | None = None) -> None:
@@ -444,19 +457,19 @@ class PGDOptimizer:
                 break
         if self._stop.is_set() and not (self.diverged or self.converged):
             with self._lock:
-                self.status = f"stopped at iteration {self._records[-1].iteration}"
+                self.status = f"stopped at iteration {self._iteration_locked()}"
 
     def stop(self) -> None:
         """Ask a running :meth:`run` (in another thread) to return after its current chunk."""
         self._stop.set()
 
-    def set_learning_rate(self, alpha: float) -> None:
+    def set_learning_rate(self, learning_rate: float) -> None:
         """Change the step size; takes effect at the next chunk, without recompiling."""
-        alpha = float(alpha)
-        if not (math.isfinite(alpha) and alpha > 0):
-            raise ValueError(f"learning rate must be > 0, got {alpha}")
+        learning_rate = float(learning_rate)
+        if not (math.isfinite(learning_rate) and learning_rate > 0):
+            raise ValueError(f"learning rate must be > 0, got {learning_rate}")
         with self._lock:
-            self._lr = alpha
+            self._lr = learning_rate
 
     # ---------------------------------------------------------------------------------------
     # reading (thread-safe snapshots)
@@ -471,14 +484,23 @@ class PGDOptimizer:
     def iteration(self) -> int:
         """Number of updates applied to the current estimate."""
         with self._lock:
-            return self._records[-1].iteration if self._records else 0
+            return self._iteration_locked()
+
+    def _iteration_locked(self) -> int:
+        latest = self._history.latest
+        return latest.iteration if latest is not None else 0
 
     @property
     def cost_history(self) -> tuple[CostRecord, ...]:
-        """Immutable snapshot of the cost records, increasing in ``iteration`` (empty before
-        :meth:`compile`)."""
+        """Immutable snapshot of the kept cost records (empty before :meth:`compile`).
+
+        Strictly increasing in ``iteration``; the first is iteration 0 (the initial estimate),
+        the last is the current estimate's. At most ``config.history_limit`` records: the
+        first ``history_limit // 2`` iterations all, later ones decimated evenly (read each
+        record's ``iteration``; do not assume ``records[i].iteration == i``).
+        """
         with self._lock:
-            return tuple(self._records)
+            return self._history.records()
 
     @property
     def trajectory(self) -> np.ndarray:
@@ -491,7 +513,7 @@ class PGDOptimizer:
     def snapshot(self) -> tuple[np.ndarray, tuple[CostRecord, ...]]:
         """Consistent (trajectory, cost_history) pair: the last record is the trajectory's cost."""
         with self._lock:
-            Q, records = self._state, tuple(self._records)
+            Q, records = self._state, self._history.records()
         return self._to_numpy(Q), records
 
     def _to_numpy(self, Q: Any) -> np.ndarray:

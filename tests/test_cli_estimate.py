@@ -109,7 +109,7 @@ def test_bad_file_exits_2_with_one_line(tmp_path, capsys):
 
 
 def test_bad_options_exit_2(tmp_path, capsys):
-    for args in (["--lr", "-1"], ["--tol", "nan"], ["--iters", "-3"],
+    for args in (["--lr", "-1"], ["--learning-rate", "0"], ["--tol", "nan"], ["--iters", "-3"],
                  ["--clock-offset", "soon"]):
         code, _, err = run_cli(["--synthetic", "--quiet", *args], capsys)
         assert code == 2 and err.count("\n") == 1, args

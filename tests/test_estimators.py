@@ -199,6 +199,6 @@ def test_pgd_respects_iters_and_tol_zero(rig_samples):
 def test_pgd_bad_settings_are_data_errors(rig_samples):
     _, samples = rig_samples
     with pytest.raises(DataError):
-        estimate(samples, "pgd", lr=-1.0)
+        estimate(samples, "pgd", learning_rate=-1.0)
     with pytest.raises(DataError, match="unknown PGD option"):
         estimate(samples, "pgd", no_such_weight=3.0)

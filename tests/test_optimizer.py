@@ -3,6 +3,7 @@ check on the shared course sets when present."""
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 
@@ -288,3 +289,81 @@ def test_time_blocked_iterations_equal_unblocked(rig) -> None:
         assert a.iteration == b.iteration
         assert b.total == pytest.approx(a.total, rel=1e-4)
         assert b.terms["motion"] == pytest.approx(a.terms["motion"], rel=1e-3, abs=1e-6)
+
+
+# ------------------------------------------------------------------------- bounded history
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/statm"), reason="needs Linux /proc")
+def test_cost_history_stays_flat_over_a_million_records() -> None:
+    from core.cost_history import CostHistory
+
+    terms = {"motion": 1.0, "gravity": 2.0}
+    hist = CostHistory(limit=256)
+    rss = {}
+    for i in range(1_000_000):
+        hist.append(CostRecord(i, 3.0, terms, 0.02))  # a new record object each time
+        if i + 1 in (10_000, 1_000_000):
+            rss[i + 1] = _rss_bytes()
+    # kept whole, 990,000 more records would take > 60 MB (list slots + record objects)
+    assert rss[1_000_000] - rss[10_000] < 8 * 1024 * 1024
+    recs = hist.records()
+    its = [r.iteration for r in recs]
+    assert len(recs) <= 256 and its[0] == 0 and its[-1] == 999_999
+    assert its[:128] == list(range(128))  # the head verbatim
+    assert all(b > a for a, b in zip(its, its[1:], strict=False))
+    tail = its[128:-1]
+    gaps = {b - a for a, b in zip(tail, tail[1:], strict=False)}
+    assert gaps == {hist.stride} and tail[-1] > 900_000  # even spacing over the whole run
+    assert hist.latest is recs[-1] and len(hist) == len(recs)
+
+
+def test_cost_history_truncate_and_order() -> None:
+    from core.cost_history import CostHistory
+
+    hist = CostHistory(limit=8)
+    for i in range(100):
+        hist.append(CostRecord(i, float(100 - i), {}, 0.02))
+    with pytest.raises(ValueError, match="increase"):
+        hist.append(CostRecord(99, 0.0, {}, 0.02))
+    hist.truncate(50)
+    its = [r.iteration for r in hist.records()]
+    assert its[0] == 0 and max(its) <= 50 and hist.latest.iteration == its[-1]
+    hist.append(CostRecord(51, 1.0, {}, 0.02))
+    assert hist.records()[-1].iteration == 51
+    with pytest.raises(ValueError):
+        CostHistory(limit=3)
+
+
+def test_optimizer_history_with_a_small_limit(rig) -> None:
+    samples, truth = rig
+    cfg = PGDConfig(learning_rate=0.02, history_limit=16, chunk=7)
+    opt = PGDOptimizer(samples, truth[0], cfg)
+    opt.run(120)
+    hist = opt.cost_history
+    its = [r.iteration for r in hist]
+    assert len(hist) <= 16 and its[0] == 0 and its[-1] == 120 == opt.iteration
+    assert its[:8] == list(range(8))
+    assert all(b > a for a, b in zip(its, its[1:], strict=False))
+    # the same records as an unbounded run, for the iterations kept
+    full = PGDOptimizer(samples, truth[0], PGDConfig(learning_rate=0.02, chunk=7,
+                                                     history_limit=1024))
+    full.run(120)
+    by_it = {r.iteration: r for r in full.cost_history}
+    for r in hist:
+        assert r == by_it[r.iteration]
+    # divergence with a decimated history: the last record is still the kept estimate's
+    opt.set_learning_rate(50.0)
+    opt.run(60)
+    assert opt.diverged
+    hist = opt.cost_history
+    its = [r.iteration for r in hist]
+    assert len(hist) <= 16 and all(b > a for a, b in zip(its, its[1:], strict=False))
+    assert hist[-1].iteration == opt.iteration
+    est = opt.trajectory
+    assert opt.cost.evaluate(est, samples)["total"] == pytest.approx(hist[-1].total, rel=1e-3)

@@ -272,7 +272,7 @@ def test_fuzz_estimate_pgd(samples: ImuSamples, lr: float | None) -> None:
     pytest.importorskip("core.optimizer")
     from core.estimators import estimate
 
-    kind, res = outcome_slow(estimate, samples, "pgd", iters=3, lr=lr)
+    kind, res = outcome_slow(estimate, samples, "pgd", iters=3, learning_rate=lr)
     if kind == "ok":
         _check_estimate(res, samples)
         assert res.iterations <= 3

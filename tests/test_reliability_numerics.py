@@ -79,7 +79,7 @@ def test_estimate_with_a_divergent_learning_rate_reports_and_returns_finite(rig_
     from core.estimators import estimate
 
     samples, q0 = rig_samples
-    res = estimate(samples, "pgd", q0=q0, iters=100, lr=1e3)
+    res = estimate(samples, "pgd", q0=q0, iters=100, learning_rate=1e3)
     assert res.info.get("diverged") is True
     assert np.all(np.isfinite(res.quat)) and _norm_error(res.quat) < 1e-6
     assert res.iterations < 100

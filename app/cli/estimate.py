@@ -48,8 +48,9 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,
                    help="maximum iterations (default: the method's own; PGD 200)")
-    p.add_argument("--lr", type=float, default=None,
-                   help="learning rate alpha (default: the method's own; PGD 0.02)")
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+                   help="PGD step size (--lr is the short spelling; default: the method's "
+                   "own, PGD 0.02)")
     p.add_argument("--tol", type=float, default=None,
                    help="stop when the relative cost decrease per iteration is below X; "
                         "0 = run all iterations (PGD default 0)")
@@ -209,8 +210,9 @@ def run(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None and v < 0:
             raise DataError(f"--{name}", f"must be >= 0, got {v}")
-    if args.lr is not None and not (math.isfinite(args.lr) and args.lr > 0):
-        raise DataError("--lr", f"must be a positive number, got {args.lr}")
+    if args.learning_rate is not None and not (math.isfinite(args.learning_rate)
+                                                and args.learning_rate > 0):
+        raise DataError("--learning-rate", f"must be a positive number, got {args.learning_rate}")
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
         raise DataError("--tol", f"must be >= 0, got {args.tol}")
     fixed_offset = _parse_clock_offset(args.clock_offset)
@@ -221,8 +223,8 @@ def run(args: argparse.Namespace) -> int:
     q0 = initial_orientation(samples)
     bar = _Progress(not args.quiet, args.method)
     try:
-        res = estimate(samples, args.method, q0=q0, iters=args.iters, lr=args.lr, tol=args.tol,
-                       progress=bar)
+        res = estimate(samples, args.method, q0=q0, iters=args.iters,
+                       learning_rate=args.learning_rate, tol=args.tol, progress=bar)
     finally:
         bar.close()
     integ = res if args.method == "integrate" else estimate(samples, "integrate", q0=q0)

@@ -41,7 +41,8 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
     p.add_argument("--method", default="smoother",
                    help="estimator for --imu / --synthetic (default smoother; pgd = the seed's)")
     p.add_argument("--iters", type=int, default=None, help="estimator iterations")
-    p.add_argument("--lr", type=float, default=None, help="estimator learning rate")
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+                   help="PGD step size (--lr is the short spelling)")
     p.add_argument("--tol", type=float, default=None, help="estimator tolerance (0 = all)")
     p.add_argument("--calib", type=Path, help="calibration JSON for --imu (default: shipped)")
     p.add_argument("--time-offset", type=float, default=0.0,
@@ -104,7 +105,8 @@ def _estimate(samples: Any, args: argparse.Namespace) -> tuple[Any, str]:
     from core.data import Trajectory
     from core.estimators import estimate
 
-    res = estimate(samples, args.method, iters=args.iters, lr=args.lr, tol=args.tol)
+    res = estimate(samples, args.method, iters=args.iters, learning_rate=args.learning_rate,
+                   tol=args.tol)
     return Trajectory(ts=res.ts, quat=res.quat), f"estimate ({args.method})"
 
 
