@@ -42,6 +42,7 @@ from core.errors import DataError, ImuPanoramaError, OutputExistsError, SizeLimi
 from core.safe_pickle import (
     DEFAULT_MAX_FILE_BYTES,
     MAX_FILE_BYTES_ENV,
+    ArrayCheck,
     check_file,
     env_limit,
     load_pickle,
@@ -150,8 +151,10 @@ def _kind_of_head(head: bytes) -> str:
     return "pickle"
 
 
-def _check_npy_header(source: str, fh: Any, limit: int) -> None:
-    """Check an .npy header before its data is read: no object dtype, bounded size."""
+def _check_npy_header(source: str, fh: Any, limit: int, check: ArrayCheck | None = None,
+                      key: str | None = None) -> None:
+    """Check an .npy header before its data is read: no object dtype, bounded size, and the
+    loader's ``check(key, shape, dtype)`` (sample / frame limits)."""
     fmt = np.lib.format
     version = fmt.read_magic(fh)
     if version == (1, 0):
@@ -166,16 +169,19 @@ def _check_npy_header(source: str, fh: Any, limit: int) -> None:
     if nbytes > limit:
         raise SizeLimitError(source, f"array of shape {tuple(shape)} ({nbytes} bytes) is above "
                              f"the limit of {limit} bytes (set {MAX_FILE_BYTES_ENV} to raise it)")
+    if check is not None:
+        check(key, tuple(int(s) for s in shape), dtype)
 
 
-def _load_npy(source: str, limit: int) -> np.ndarray:
+def _load_npy(source: str, limit: int, check: ArrayCheck | None = None) -> np.ndarray:
     with open(source, "rb") as fh:
-        _check_npy_header(source, fh, limit)
+        _check_npy_header(source, fh, limit, check)
         fh.seek(0)
         return np.lib.format.read_array(fh, allow_pickle=False)
 
 
-def _load_npz(source: str, limit: int) -> dict[str, np.ndarray]:
+def _load_npz(source: str, limit: int, check: ArrayCheck | None = None
+              ) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     with zipfile.ZipFile(source) as zf:
         infos = zf.infolist()
@@ -191,14 +197,16 @@ def _load_npz(source: str, limit: int) -> dict[str, np.ndarray]:
         for info in infos:
             key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
             with zf.open(info) as member:
-                _check_npy_header(source, member, limit)
+                _check_npy_header(source, member, limit, check, key)
             with zf.open(info) as member:
                 out[key] = np.lib.format.read_array(member, allow_pickle=False)
     return out
 
 
-def _read_container(path: str | os.PathLike[str], what: str) -> Any:
-    """Load a pickle / npz / npy input as plain Python + numpy objects (no validation)."""
+def _read_container(path: str | os.PathLike[str], what: str,
+                    check: ArrayCheck | None = None) -> Any:
+    """Load a pickle / npz / npy input as plain Python + numpy objects (no validation beyond
+    ``check(key, shape, dtype)``, called on every array before its data is read)."""
     source = os.fspath(path)
     kind = file_kind(source)
     limit = max_file_bytes()
@@ -208,11 +216,11 @@ def _read_container(path: str | os.PathLike[str], what: str) -> Any:
     if kind == "hdf5":
         raise DataError(source, "HDF5 / MATLAB v7.3 files are not supported")
     if kind == "pickle":
-        return load_pickle(source, max_bytes=limit)
+        return load_pickle(source, max_bytes=limit, check_array=check)
     try:
         if kind == "npz":
-            return _load_npz(source, limit)
-        return _load_npy(source, limit)
+            return _load_npz(source, limit, check)
+        return _load_npy(source, limit, check)
     except ImuPanoramaError:
         raise
     except MemoryError:
@@ -263,9 +271,67 @@ def _check_count(source: str, name: str, n: int, minimum: int, limit: int, env: 
         raise DataError(source, f"{name} is empty (no samples)")
     if n < minimum:
         raise DataError(source, f"{name} has only {n} sample(s); need at least {minimum}")
+    _check_limit(source, name, n, limit, env)
+
+
+def _check_limit(source: str, name: str, n: int, limit: int, env: str) -> None:
     if n > limit:
         raise SizeLimitError(source, f"{name} has {n} samples, above the limit of {limit} "
                              f"(set {env} to raise it)")
+
+
+# Limits checked on each array's header, before its data is read (the pickle / npz / npy
+# readers call these with the dict key and the shape); the checks after loading stay.
+
+
+def _imu_array_check(source: str, limits: Limits) -> ArrayCheck:
+    """Refuse an IMU array with more than ``max_imu_samples`` samples: a (7, N) / (6, N) /
+    (1, N) / (N, 1) array has N = its longer side, any other array N = its size."""
+
+    def check(key: str | None, shape: tuple[int, ...], dtype: Any) -> None:
+        if key not in (None, "data", "vals", "ts"):
+            return
+        n = max(shape) if len(shape) == 2 and min(shape) <= 7 else math.prod(shape)
+        _check_limit(source, "IMU recording", n, limits.max_imu_samples, MAX_IMU_SAMPLES_ENV)
+
+    return check
+
+
+def _vicon_array_check(source: str, limits: Limits) -> ArrayCheck:
+    """Refuse VICON ``rots`` (3, 3, M) / ``ts`` with M above ``max_imu_samples``."""
+
+    def check(key: str | None, shape: tuple[int, ...], dtype: Any) -> None:
+        if key == "rots" and len(shape) == 3:
+            m = shape[2]
+        elif key == "ts":
+            m = math.prod(shape)
+        else:
+            return
+        _check_limit(source, "VICON recording", m, limits.max_imu_samples, MAX_IMU_SAMPLES_ENV)
+
+    return check
+
+
+def _camera_array_check(source: str, limits: Limits) -> ArrayCheck:
+    """Refuse ``cam`` (H, W, 3, K) / ``ts`` with K above ``max_camera_frames``."""
+
+    def check(key: str | None, shape: tuple[int, ...], dtype: Any) -> None:
+        if key == "cam" and len(shape) == 4:
+            k = shape[3]
+        elif key == "ts":
+            k = math.prod(shape)
+        else:
+            return
+        _check_frames(source, k, limits)
+
+    return check
+
+
+def _check_frames(source: str, k: int, limits: Limits) -> None:
+    if k > limits.max_camera_frames:
+        raise SizeLimitError(source, f"{k} camera frames, above the limit of "
+                             f"{limits.max_camera_frames} (set {MAX_CAMERA_FRAMES_ENV} to raise "
+                             "it)")
 
 
 def _timestamps(source: str, name: str, value: Any, n: int) -> np.ndarray:
@@ -359,7 +425,9 @@ def load_imu(path: str | os.PathLike[str]) -> RawImu:
         timestamps (index). SizeLimitError above the file-size or sample limits.
     """
     source = os.fspath(path)
-    return _imu_from_object(source, _read_container(source, "IMU"), Limits.from_env())
+    limits = Limits.from_env()
+    obj = _read_container(source, "IMU", _imu_array_check(source, limits))
+    return _imu_from_object(source, obj, limits)
 
 
 def _vicon_from_object(source: str, obj: Any, limits: Limits) -> Vicon:
@@ -412,7 +480,9 @@ def load_vicon(path: str | os.PathLike[str]) -> Vicon:
         (reported with the file's frame indices). SizeLimitError above the limits.
     """
     source = os.fspath(path)
-    return _vicon_from_object(source, _read_container(source, "VICON"), Limits.from_env())
+    limits = Limits.from_env()
+    obj = _read_container(source, "VICON", _vicon_array_check(source, limits))
+    return _vicon_from_object(source, obj, limits)
 
 
 def _camera_from_object(source: str, obj: Any, limits: Limits) -> Camera:
@@ -430,10 +500,7 @@ def _camera_from_object(source: str, obj: Any, limits: Limits) -> Camera:
     k = cam.shape[3]
     if k == 0:
         raise DataError(source, "'cam' has no frames (K = 0)")
-    if k > limits.max_camera_frames:
-        raise SizeLimitError(source, f"{k} camera frames, above the limit of "
-                             f"{limits.max_camera_frames} (set {MAX_CAMERA_FRAMES_ENV} to raise "
-                             "it)")
+    _check_frames(source, k, limits)
     ts = _timestamps(source, "'ts'", obj["ts"], k)
     _strictly_increasing(source, "'ts'", ts)
     return Camera(source=source, ts=ts, frames=np.moveaxis(cam, 3, 0))
@@ -454,7 +521,9 @@ def load_camera(path: str | os.PathLike[str]) -> Camera:
         file-size or frame-count limits.
     """
     source = os.fspath(path)
-    return _camera_from_object(source, _read_container(source, "camera"), Limits.from_env())
+    limits = Limits.from_env()
+    obj = _read_container(source, "camera", _camera_array_check(source, limits))
+    return _camera_from_object(source, obj, limits)
 
 
 # ----------------------------------------------------------------------------- BROAD

@@ -21,19 +21,32 @@ state never reaches numpy's C code, object / structured / datetime dtypes are re
 object array would need pickled Python objects), and the memory an array takes is bounded by
 the file's size.
 
+Large byte strings (>= :data:`LAZY_PAYLOAD_BYTES`, i.e. array data) are not read while the
+stream is parsed: the unpickler (the pure-Python ``pickle._Unpickler`` with these opcodes
+replaced) records their offset, seeks past them, and reads them only when the array they
+belong to is built, straight into the array's buffer (no ``bytes`` / ``str`` copies). Before
+that read, the caller's ``check_array(key, shape, dtype)`` sees the array's shape (``key`` is
+the dict key the array is stored under, None for a bare array): a loader refuses a camera
+file above the frame limit there, before any frame is read. Every stream is also bounded in
+opcodes (:data:`MAX_OPCODES`), since the Python unpickler is slower than the C one.
+
 Errors are :class:`core.errors.DataError` (one line, ``"<file>: <problem>"``); a file above the
 size limit raises :class:`core.errors.SizeLimitError` before anything is read.
 """
 
 from __future__ import annotations
 
+import codecs
 import collections
+import contextvars
 import io
 import math
 import os
 import pickle
 import stat
+import struct
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -56,6 +69,14 @@ MAX_NESTING = 64
 MAX_NDIM = 32
 #: numpy dtype kinds an array may have: bool, signed, unsigned, float, complex, bytes, str.
 ALLOWED_DTYPE_KINDS = frozenset("biufcSU")
+#: Byte strings at least this long are read lazily, when (and if) their array is built.
+LAZY_PAYLOAD_BYTES = 1 << 20
+#: Most pickle opcodes in one file (data files of arrays use a few hundred).
+MAX_OPCODES = 4_000_000
+
+#: ``check_array(key, shape, dtype)``: raise (e.g. SizeLimitError) to refuse an array before
+#: its data is read; ``key`` is its dict key (str) or None.
+ArrayCheck = Callable[[str | None, tuple[int, ...], np.dtype[Any]], None]
 
 
 def env_limit(name: str, default: int) -> int:
@@ -200,7 +221,9 @@ def _as_dtype(value: Any) -> np.dtype[Any]:
 # ----------------------------------------------------------------------------- arrays
 
 
-def _as_data_bytes(data: Any) -> bytes | bytearray:
+def _as_data_bytes(data: Any, size: int | None = None) -> bytes | bytearray:
+    if isinstance(data, _LazyPayload):
+        return data.read_as_bytes(size)
     if isinstance(data, (bytes, bytearray)):
         return data
     if isinstance(data, str):  # Python 2 pickle loaded with encoding='latin1'
@@ -225,13 +248,16 @@ def _checked_shape(shape: Any) -> tuple[int, ...]:
 
 def _build_array(shape: Any, dtype: np.dtype[Any], fortran: Any, data: Any) -> np.ndarray:
     shape = _checked_shape(shape)
-    buf = _as_data_bytes(data)
+    load = _LOAD.get(None)
+    if load is not None and load.check_array is not None:
+        load.check_array(load.key, shape, dtype)  # before the data is read
     count = math.prod(shape)
-    if count * dtype.itemsize != len(buf):
-        raise _Refused(
-            f"array data has {len(buf)} bytes, shape {shape} of {dtype.str} needs "
-            f"{count * dtype.itemsize}"
-        )
+    need = count * dtype.itemsize
+    raw = data.n if isinstance(data, _LazyPayload) and data.kind != "utf8-latin1" else None
+    buf = _as_data_bytes(data, need) if raw in (None, need) else b""
+    if need != (raw if raw is not None else len(buf)):
+        raise _Refused(f"array data has {raw if raw is not None else len(buf)} bytes, shape "
+                       f"{shape} of {dtype.str} needs {need}")
     flat = np.frombuffer(buf, dtype=dtype, count=count)
     if not flat.flags.writeable:  # immutable bytes: copy so the result behaves like numpy's
         flat = flat.copy()
@@ -280,6 +306,8 @@ def _frombuffer(buf: Any, dtype: Any, shape: Any, order: Any) -> _ArrayProxy:
 
 def _scalar(dtype: Any, data: Any = None) -> _ArrayProxy:
     dt = _as_dtype(dtype)
+    if isinstance(data, _LazyPayload):
+        raise _Refused("malformed numpy scalar")
     buf = _as_data_bytes(data)
     if len(buf) != dt.itemsize:
         raise _Refused("malformed numpy scalar")
@@ -289,10 +317,16 @@ def _scalar(dtype: Any, data: Any = None) -> _ArrayProxy:
 # ----------------------------------------------------------------------------- builtins
 
 
-def _codecs_encode(text: Any, encoding: Any = "utf-8", *rest: Any) -> bytes:
+def _codecs_encode(text: Any, encoding: Any = "utf-8", *rest: Any) -> Any:
+    if isinstance(text, _LazyPayload) and text.kind in ("utf8", "latin1") and not rest \
+            and encoding in ("latin1", "latin-1"):
+        return text.encoded_latin1()  # still lazy: array data of a Python 3 protocol-2 pickle
     if rest or not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
         raise _Refused("_codecs.encode is allowed only as encode(str, 'latin1')")
-    return text.encode("latin1")
+    try:
+        return text.encode("latin1")
+    except UnicodeEncodeError as err:
+        raise _Refused("_codecs.encode of text that is not latin-1") from err
 
 
 def _plain_iterable(value: Any) -> Any:
@@ -317,6 +351,7 @@ def _complex(real: Any = 0.0, imag: Any = 0.0) -> complex:
 
 
 def _bytearray(*args: Any) -> bytearray:
+    args = tuple(_materialised(a) for a in args)
     if args == ():
         return bytearray()
     if len(args) == 1 and isinstance(args[0], (bytes, bytearray)):
@@ -327,6 +362,7 @@ def _bytearray(*args: Any) -> bytearray:
 
 
 def _bytes(*args: Any) -> bytes:
+    args = tuple(_materialised(a) for a in args)
     if args == ():
         return b""  # Python 3 protocol 0-2 pickles of b"" call bytes()
     if len(args) == 1 and isinstance(args[0], (bytes, bytearray)):
@@ -364,13 +400,29 @@ def _allowlist() -> dict[tuple[str, str], _Guard]:
 ALLOWED_GLOBALS: dict[tuple[str, str], _Guard] = _allowlist()
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """``pickle.Unpickler`` whose ``find_class`` resolves only :data:`ALLOWED_GLOBALS`.
+def _materialised(value: Any) -> Any:
+    return value.read_as_object() if isinstance(value, _LazyPayload) else value
+
+
+class RestrictedUnpickler(pickle._Unpickler):  # noqa: SLF001 - the Python unpickler, on purpose
+    """The pure-Python unpickler with ``find_class`` resolving only :data:`ALLOWED_GLOBALS`.
 
     Nothing is imported: the lookup is a dictionary of (module, name) pairs, so even the
     import side effects of a named module are avoided. Persistent ids and out-of-band buffers
     are refused by the base class (no ``persistent_load`` / ``buffers`` are given).
+
+    Unlike ``pickle.Unpickler`` (C), this one lets byte strings of at least
+    :data:`LAZY_PAYLOAD_BYTES` outside a frame stay in the file (:class:`_LazyPayload`) and
+    tells the array builder under which dict key an array is stored, so a loader can refuse
+    an array by its shape before its data is read (``check_array`` of :func:`load_pickle`).
+    Streams are limited to :data:`MAX_OPCODES` opcodes.
     """
+
+    dispatch = dict(pickle._Unpickler.dispatch)  # noqa: SLF001
+
+    def __init__(self, file: _BoundedReader, **kwargs: Any) -> None:
+        super().__init__(file, **kwargs)
+        self._source = file
 
     def find_class(self, module: str, name: str) -> Any:
         guard = ALLOWED_GLOBALS.get((module, name))
@@ -380,6 +432,203 @@ class RestrictedUnpickler(pickle.Unpickler):
                 "containers may be unpickled)"
             )
         return guard
+
+    def load(self) -> Any:
+        """Read one pickled object (the base class's loop, with an opcode budget)."""
+        self._unframer = pickle._Unframer(self._file_read, self._file_readline)  # noqa: SLF001
+        self.read = self._unframer.read
+        self.readinto = self._unframer.readinto
+        self.readline = self._unframer.readline
+        self.metastack = []
+        self.stack: list[Any] = []
+        self.append = self.stack.append
+        self.proto = 0
+        read, dispatch = self.read, self.dispatch
+        budget = MAX_OPCODES
+        try:
+            while True:
+                key = read(1)
+                if not key:
+                    raise EOFError
+                budget -= 1
+                if budget < 0:
+                    raise _Refused(f"more than {MAX_OPCODES} pickle opcodes (not a data file "
+                                   "of arrays)")
+                op = dispatch.get(key[0])
+                if op is None:
+                    raise pickle.UnpicklingError(f"invalid load key {key!r}")
+                op(self)
+        except pickle._Stop as stop:  # noqa: SLF001
+            return stop.value
+
+    # -- the dict key an array is built under (stack: [..., key, target, state/args])
+
+    def _note_key(self) -> None:
+        load = _LOAD.get(None)
+        if load is not None:
+            st = self.stack
+            load.key = st[-3] if len(st) >= 3 and isinstance(st[-3], str) else None
+
+    def _load_build(self) -> None:
+        self._note_key()
+        pickle._Unpickler.load_build(self)  # noqa: SLF001
+
+    def _load_reduce(self) -> None:
+        self._note_key()
+        pickle._Unpickler.load_reduce(self)  # noqa: SLF001
+
+    # -- counted strings: lazy when long and outside a frame
+
+    def _counted(self, width: int, kind: str) -> None:
+        fmt = {4: "<i" if kind == "latin1" else "<I", 8: "<Q"}[width]
+        head = self.read(width)
+        if len(head) < width:
+            raise EOFError
+        (n,) = struct.unpack(fmt, head)
+        if n < 0:
+            raise pickle.UnpicklingError("negative byte count")
+        if n >= LAZY_PAYLOAD_BYTES and self._outside_frame():
+            self.append(_LazyPayload(self._source, self._source.skip(n), n, kind))
+            return
+        data = self.read(n)
+        if len(data) < n:
+            raise EOFError
+        self.append(_LazyPayload.convert(bytes(data), kind))
+
+    def _outside_frame(self) -> bool:
+        frame = self._unframer.current_frame
+        if frame is None:
+            return True
+        pos = frame.tell()
+        end = frame.seek(0, io.SEEK_END)
+        frame.seek(pos)
+        if pos < end:
+            return False  # the string is in the frame (or crosses its end: an error later)
+        self._unframer.current_frame = None
+        return True
+
+    def _load_binstring(self) -> None:
+        self._counted(4, "latin1")
+
+    def _load_binbytes(self) -> None:
+        self._counted(4, "bytes")
+
+    def _load_binbytes8(self) -> None:
+        self._counted(8, "bytes")
+
+    def _load_bytearray8(self) -> None:
+        self._counted(8, "bytearray")
+
+    def _load_binunicode(self) -> None:
+        self._counted(4, "utf8")
+
+    def _load_binunicode8(self) -> None:
+        self._counted(8, "utf8")
+
+    def _load_newobj(self) -> None:
+        if not isinstance(self.stack[-2] if len(self.stack) >= 2 else None, type):
+            raise _Refused("NEWOBJ class argument must be a type (allowed globals are "
+                           "functions)")
+        pickle._Unpickler.load_newobj(self)  # noqa: SLF001
+
+    def _load_newobj_ex(self) -> None:
+        if not isinstance(self.stack[-3] if len(self.stack) >= 3 else None, type):
+            raise _Refused("NEWOBJ_EX class argument must be a type (allowed globals are "
+                           "functions)")
+        pickle._Unpickler.load_newobj_ex(self)  # noqa: SLF001
+
+    dispatch[pickle.NEWOBJ[0]] = _load_newobj
+    dispatch[pickle.NEWOBJ_EX[0]] = _load_newobj_ex
+    dispatch[pickle.BUILD[0]] = _load_build
+    dispatch[pickle.REDUCE[0]] = _load_reduce
+    dispatch[pickle.BINSTRING[0]] = _load_binstring
+    dispatch[pickle.BINBYTES[0]] = _load_binbytes
+    dispatch[pickle.BINBYTES8[0]] = _load_binbytes8
+    dispatch[pickle.BYTEARRAY8[0]] = _load_bytearray8
+    dispatch[pickle.BINUNICODE[0]] = _load_binunicode
+    dispatch[pickle.BINUNICODE8[0]] = _load_binunicode8
+
+
+@dataclass
+class _LoadState:
+    """What the array builder needs to know about the load in progress."""
+
+    check_array: ArrayCheck | None
+    key: str | None = None
+
+
+_LOAD: contextvars.ContextVar[_LoadState] = contextvars.ContextVar("safe_pickle_load")
+
+#: chunk of a lazy payload decoded at a time (UTF-8 text of a Python 3 protocol-2 pickle)
+_DECODE_CHUNK = 1 << 22
+
+
+class _LazyPayload:
+    """A counted string still in the file: ``n`` bytes at ``offset``.
+
+    ``kind``: ``"bytes"`` / ``"bytearray"`` (raw), ``"latin1"`` (Python 2 ``str``, read with
+    encoding latin-1: the bytes are the text), ``"utf8"`` (``str``), ``"utf8-latin1"`` (the
+    latin-1 encoding of UTF-8 text: ``_codecs.encode(text, 'latin1')`` of a Python 3
+    protocol-2 pickle).
+    """
+
+    __slots__ = ("kind", "n", "offset", "source")
+
+    def __init__(self, source: _BoundedReader, offset: int, n: int, kind: str) -> None:
+        self.source, self.offset, self.n, self.kind = source, offset, n, kind
+
+    @staticmethod
+    def convert(data: bytes, kind: str) -> Any:
+        if kind == "latin1":
+            return data.decode("latin1")
+        if kind == "utf8":
+            return str(data, "utf-8", "surrogatepass")
+        return bytearray(data) if kind == "bytearray" else data
+
+    def encoded_latin1(self) -> _LazyPayload:
+        kind = "bytes" if self.kind == "latin1" else "utf8-latin1"
+        return _LazyPayload(self.source, self.offset, self.n, kind)
+
+    def read_as_object(self) -> Any:
+        """The Python object the pickle meant (``bytes``, ``bytearray`` or ``str``)."""
+        if self.kind == "utf8-latin1":
+            return bytes(self.read_as_bytes(None))
+        buf = self.source.read_at(self.offset, self.n)
+        return self.convert(bytes(buf), self.kind) if self.kind != "bytearray" else buf
+
+    def read_as_bytes(self, size: int | None) -> bytearray:
+        """The payload as array data (a fresh writable buffer). ``size``: the bytes the array
+        needs; a payload of another size is refused without reading it (raw kinds)."""
+        if self.kind in ("bytes", "bytearray", "latin1"):
+            if size is not None and size != self.n:
+                raise _Refused(f"array data has {self.n} bytes, the array needs {size}")
+            return self.source.read_at(self.offset, self.n)
+        if self.kind == "utf8":  # a str as array data: its latin-1 encoding
+            return self.encoded_latin1().read_as_bytes(size)
+        return self._utf8_to_latin1(size)
+
+    def _utf8_to_latin1(self, size: int | None) -> bytearray:
+        decoder = codecs.getincrementaldecoder("utf-8")("surrogatepass")
+        out = bytearray(size if size is not None else 0)
+        filled, pos, end = 0, self.offset, self.offset + self.n
+        while pos < end:
+            step = min(_DECODE_CHUNK, end - pos)
+            chunk = self.source.read_at(pos, step)
+            pos += step
+            try:
+                piece = decoder.decode(bytes(chunk), final=pos >= end).encode("latin1")
+            except UnicodeError as err:
+                raise _Refused("array data is not latin-1 text") from err
+            if size is None:
+                out += piece
+            elif filled + len(piece) > size:
+                raise _Refused(f"array data has more than the {size} bytes the array needs")
+            else:
+                out[filled : filled + len(piece)] = piece
+            filled += len(piece)
+        if size is not None and filled != size:
+            raise _Refused(f"array data has {filled} bytes, the array needs {size}")
+        return out
 
 
 def _finish(obj: Any, memo: dict[int, Any], depth: int) -> Any:
@@ -396,6 +645,9 @@ def _finish(obj: Any, memo: dict[int, Any], depth: int) -> Any:
         return obj.array
     if isinstance(obj, _DTypeProxy):
         memo[key] = obj.dtype()
+        return memo[key]
+    if isinstance(obj, _LazyPayload):
+        memo[key] = obj.read_as_object()
         return memo[key]
     if isinstance(obj, _Guard):
         raise _Refused(f"bare global {obj._name} in the data")
@@ -468,7 +720,8 @@ def check_file(path: str | os.PathLike[str], *, max_bytes: int | None = None) ->
     return size
 
 
-def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -> object:
+def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None,
+                check_array: ArrayCheck | None = None) -> object:
     """Load a pickle file with the restricted unpickler.
 
     Args:
@@ -476,6 +729,11 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
             latin-1, which is what numpy needs for their array data).
         max_bytes: refuse larger files with SizeLimitError before reading; default
             ``$IMU_PANORAMA_MAX_FILE_BYTES`` or 2 GiB.
+        check_array: ``check_array(key, shape, dtype)`` is called for every array before its
+            data is read (``key``: the dict key it is stored under, or None); whatever
+            :class:`core.errors.DataError` it raises (e.g. a SizeLimitError for too many
+            frames) propagates unchanged, so refusing a large array costs neither the time
+            nor the memory of reading it.
 
     Returns:
         The unpickled object: nested dict / list / tuple / numbers / strings and numpy arrays
@@ -494,12 +752,13 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
         # pickle costs its array data, not that plus a copy of the file), through a reader
         # that never reads past the size checked at open.
         stream = _BoundedReader(fh, size)
+        token = _LOAD.set(_LoadState(check_array))
         try:
             unpickler = RestrictedUnpickler(stream, encoding="latin1", errors="strict")
-            obj = unpickler.load()
+            obj = _finish(unpickler.load(), {}, 0)
             if os.fstat(fh.fileno()).st_size != size:
                 raise DataError(p, "file changed while it was being read")
-            return _finish(obj, {}, 0)
+            return obj
         except DataError:
             raise
         except _Refused as err:
@@ -516,6 +775,8 @@ def load_pickle(path: str | os.PathLike[str], *, max_bytes: int | None = None) -
         except Exception as err:  # noqa: BLE001 - every malformed stream becomes one DataError
             problem = f"not a valid pickle ({type(err).__name__}: {_short(err)})"
             raise DataError(p, problem) from None
+        finally:
+            _LOAD.reset(token)
 
 
 #: read buffer of the pickle stream (the unpickler prefetches 128 KiB at a time through peek)
@@ -552,6 +813,34 @@ class _BoundedReader:
 
     def peek(self, n: int = 0) -> bytes:
         return self._fh.peek(n)[: self._left]
+
+    def skip(self, n: int) -> int:
+        """Move past ``n`` bytes without reading them; returns their file offset. Raises
+        EOFError if the file holds fewer."""
+        if n > self._left:
+            raise EOFError
+        offset = self._fh.tell()
+        self._fh.seek(n, io.SEEK_CUR)
+        self._left -= n
+        return offset
+
+    def read_at(self, offset: int, n: int) -> bytearray:
+        """``n`` bytes at file ``offset`` into a new buffer; the stream position is kept."""
+        out = bytearray(n)
+        view = memoryview(out)
+        here = self._fh.tell()
+        try:
+            self._fh.seek(offset)
+            got = 0
+            while got < n:
+                k = self._fh.readinto(view[got:])
+                if not k:
+                    raise EOFError
+                got += k
+        finally:
+            view.release()
+            self._fh.seek(here)
+        return out
 
 
 def _short(err: BaseException, limit: int = 160) -> str:

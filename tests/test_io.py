@@ -619,3 +619,77 @@ def test_shared_broad_trials_load(broad_dir: Path) -> None:
         norm = np.linalg.norm(trial.samples.acc[~trial.movement], axis=1)
         assert np.median(norm) == pytest.approx(1.0, abs=0.03)
         assert trial.movement.any() and "BROAD" in trial.info
+
+
+# ------------------------------------------------------------------ limits before the data
+
+
+def _py2_camera_pickle(path: Path, cam: np.ndarray, ts: np.ndarray) -> Path:
+    """A camera pickle as Python 2 wrote the course files: array data in BINSTRING."""
+    import pickletools  # noqa: F401 (documentation: opcodes below are pickle protocol 2)
+
+    def array(a: np.ndarray) -> bytes:
+        shape = b"".join(b"J" + int(s).to_bytes(4, "little", signed=True) for s in a.shape)
+        tup = {1: b"\x85", 2: b"\x86", 3: b"\x87"}.get(a.ndim, b"t")
+        shape = (b"(" + shape + b"t") if a.ndim > 3 else (shape + tup)
+        data = a.tobytes(order="F" if a.ndim == 4 else "C")
+        return (b"cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85U\x01b\x87R"
+                b"(K\x01" + shape + b"cnumpy\ndtype\nU\x02" + a.dtype.str[1:].encode()
+                + b"K\x00K\x01\x87R(K\x03U\x01" + (b"|" if a.dtype.itemsize == 1 else b"<")
+                + b"NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb"
+                + (b"\x88" if a.ndim == 4 else b"\x89")
+                + b"T" + len(data).to_bytes(4, "little") + data + b"tb")
+
+    raw = b"\x80\x02}(U\x03cam" + array(cam) + b"U\x02ts" + array(ts) + b"u."
+    path.write_bytes(raw)
+    return path
+
+
+@pytest.mark.parametrize("writer", ["py2", "protocol2", "protocol4", "protocol5", "npz"])
+def test_camera_frame_limit_is_checked_before_the_frames_are_read(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, writer: str) -> None:
+    import tracemalloc
+
+    k = 40  # 40 frames of 240 x 320 x 3: 9.2 MB of frame data
+    cam = np.asfortranarray(np.random.default_rng(0).integers(0, 256, (240, 320, 3, k),
+                                                              dtype=np.uint8))
+    ts = (1.3e9 + np.arange(k) / 17.0)[None, :]
+    path = tmp_path / "cam1.p"
+    if writer == "py2":
+        _py2_camera_pickle(path, cam, ts)
+    elif writer == "npz":
+        path = tmp_path / "cam1.npz"
+        np.savez(path, cam=cam, ts=ts)
+    else:
+        _pickle(path, {"cam": cam, "ts": ts}, protocol=int(writer[-1]))
+    assert len(io.load_camera(path)) == k  # the file itself is fine
+    monkeypatch.setenv(io.MAX_CAMERA_FRAMES_ENV, "20")
+    tracemalloc.start()
+    try:
+        message = _error(io.load_camera, path, "40 camera frames", "limit of 20",
+                         io.MAX_CAMERA_FRAMES_ENV, kind=SizeLimitError)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert "\n" not in message
+    # nothing of the frames is read: the peak is the 1 MiB read buffer and small objects
+    assert peak < cam.nbytes / 5, f"refusing peaked at {peak} bytes"
+
+
+def test_imu_sample_limit_is_checked_before_the_samples_are_read(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import tracemalloc
+
+    data = _imu_array(200_000)  # 11 MB
+    for name, obj in (("bare.p", data), ("dict.p", {"vals": data[1:], "ts": data[:1]})):
+        path = _pickle(tmp_path / name, obj, protocol=4)
+        monkeypatch.setenv(io.MAX_IMU_SAMPLES_ENV, "100000")
+        tracemalloc.start()
+        try:
+            _error(io.load_imu, path, "200000 samples", "limit of 100000", kind=SizeLimitError)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert peak < data.nbytes / 5, (name, peak)
+        monkeypatch.setenv(io.MAX_IMU_SAMPLES_ENV, "200000")
+        assert len(io.load_imu(path).ts) == 200_000
