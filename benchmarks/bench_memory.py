@@ -19,7 +19,12 @@ Stages:
   panorama (orientation from a synthetic rig's ground truth) -> PNG encoding.
 * ``limits``: the same files loaded with ``IMU_PANORAMA_MAX_IMU_SAMPLES``,
   ``IMU_PANORAMA_MAX_CAMERA_FRAMES`` and ``IMU_PANORAMA_MAX_FILE_BYTES`` set below their size:
-  each must be refused with a ``SizeLimitError`` (message printed) and a small peak.
+  each must be refused with a ``SizeLimitError`` (message printed) and a small peak. The
+  sample and frame limits are checked on each array's header before its data is read; as a
+  reference, the same run loads ``cam1.p`` whole (limit lifted): what refusing it used to
+  cost (the limit was checked only after the load). Before that change, refusing the
+  2000-frame ``cam1.p`` at a 1000-frame limit took 4.5 s and 1.4 GB on a quiet machine (17.2 s
+  and 1402 MB peak on a loaded one, same machine as the "after" figures in docs/inputs.md).
 
 Usage::
 
@@ -212,8 +217,20 @@ def stage_limits(work: Path, n_samples: int, n_frames: int) -> dict[str, Any]:
                 os.environ[env] = saved
         print(f"    -> {msg if msg else 'NOT REFUSED'}")
         results.append({"what": what, "env": env, "limit": limit, "refused": msg is not None,
-                        "message": msg, "peak_mb": m.rows[-1]["peak_mb"]})
-    return {"stage": "limits", "cases": results, "rows": m.rows}
+                        "message": msg, "peak_mb": m.rows[-1]["peak_mb"],
+                        "seconds": m.rows[-1]["seconds"]})
+    refusal = next(r for r in results if r["what"] == "camera frames")
+    cam = m.step("reference: load_camera (cam1.p) whole", io.load_camera, work / "cam1.p")
+    full = m.rows[-1]
+    print(f"  refusing cam1.p ({len(cam)} frames) at a {n_frames // 2}-frame limit: "
+          f"{refusal['seconds']:.2f} s, peak {refusal['peak_mb']:.0f} MB; loading it whole "
+          f"(what refusing cost when the limit was checked after the load): "
+          f"{full['seconds']:.2f} s, peak {full['peak_mb']:.0f} MB")
+    del cam
+    return {"stage": "limits", "cases": results, "rows": m.rows,
+            "camera_refusal": {"seconds": refusal["seconds"], "peak_mb": refusal["peak_mb"],
+                               "full_load_seconds": full["seconds"],
+                               "full_load_peak_mb": full["peak_mb"]}}
 
 
 # ------------------------------------------------------------------------------ driver

@@ -97,8 +97,8 @@ def time_path(samples: ImuSamples, q0: np.ndarray, gradient: str, iters: int, re
             "cpu_ms": 1e3 * statistics.median(cpu_iter), "final_cost": opt.cost_history[-1].total}
 
 
-def _cli_estimate(imu: Path | None, iters: int, work: Path) -> tuple[float, dict]:
-    """Wall time of one ``imu-panorama estimate --method pgd --tol 0`` and its report."""
+def _cli_estimate(imu: Path | None, iters: int, work: Path) -> tuple[float, float, dict]:
+    """Wall and CPU time of one ``imu-panorama estimate --method pgd --tol 0``, its report."""
     from app.cli.main import main as cli_main
 
     report = work / f"report-{iters}-{time.perf_counter_ns()}.json"
@@ -106,18 +106,18 @@ def _cli_estimate(imu: Path | None, iters: int, work: Path) -> tuple[float, dict
     argv = ["estimate", *src, "--method", "pgd", "--tol", "0", "--iters", str(iters),
             "--report", str(report)]
     sink = io.StringIO()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
         code = cli_main(argv)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     if code != 0:
         raise SystemExit(f"estimate failed ({code}): {sink.getvalue()[-500:]}")
-    return seconds, json.loads(report.read_text())
+    return seconds, cpu, json.loads(report.read_text())
 
 
-def reference_ms(samples: ImuSamples, q0: np.ndarray, iters: int = 300) -> float:
-    """ms per iteration of a fused ``jit(value_and_grad)`` PGD step (autodiff), one call per
-    iteration, float32, on ``samples``."""
+def reference_ms(samples: ImuSamples, q0: np.ndarray, iters: int = 300) -> tuple[float, float]:
+    """(wall, CPU) ms per iteration of a fused ``jit(value_and_grad)`` PGD step (autodiff),
+    one call per iteration, float32, on ``samples``."""
     from core.cost import SeedCost, pack, prepare_inputs
 
     cost = SeedCost()
@@ -136,11 +136,11 @@ def reference_ms(samples: ImuSamples, q0: np.ndarray, iters: int = 300) -> float
 
     lr = jnp.float32(0.02)
     jax.block_until_ready(step(Q, lr))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(iters):
         Q, _vals = step(Q, lr)
     jax.block_until_ready(Q)
-    return 1e3 * (time.perf_counter() - t0) / iters
+    return (1e3 * (time.perf_counter() - t0) / iters, 1e3 * (time.process_time() - c0) / iters)
 
 
 def outside_section(samples: ImuSamples, q0: np.ndarray, imu: Path | None,
@@ -152,22 +152,27 @@ def outside_section(samples: ImuSamples, q0: np.ndarray, imu: Path | None,
     with tempfile.TemporaryDirectory(prefix="bench-pgd-") as d:
         work = Path(d)
         _cli_estimate(imu, short_iters, work)  # warm-up: imports, compilation
-        ref_before = reference_ms(samples, q0)
-        short_s, _ = _cli_estimate(imu, short_iters, work)
-        long_s, rep = _cli_estimate(imu, long_iters, work)
-        ref_after = reference_ms(samples, q0)
-    outside = 1e3 * (long_s - short_s) / (long_iters - short_iters)
+        ref_before, ref_cpu_before = reference_ms(samples, q0)
+        short_s, short_cpu, _ = _cli_estimate(imu, short_iters, work)
+        long_s, long_cpu, rep = _cli_estimate(imu, long_iters, work)
+        ref_after, ref_cpu_after = reference_ms(samples, q0)
+    d_iters = long_iters - short_iters
+    outside = 1e3 * (long_s - short_s) / d_iters
+    outside_cpu = 1e3 * (long_cpu - short_cpu) / d_iters
     own = 1e3 * rep["optimize_seconds"] / max(rep["iterations"], 1)
     ref = 0.5 * (ref_before + ref_after)
+    ref_cpu = 0.5 * (ref_cpu_before + ref_cpu_after)
     print(f"outside (estimate --method pgd --tol 0, {long_iters} vs {short_iters} iterations): "
-          f"{outside:.3f} ms/iteration ({long_s:.2f} s vs {short_s:.2f} s)")
+          f"{outside:.3f} ms/iteration wall ({long_s:.2f} s vs {short_s:.2f} s), "
+          f"{outside_cpu:.3f} ms CPU")
     print(f"optimizer's own figure (report optimize_seconds / iterations): {own:.3f} ms/iteration")
-    print(f"reference fused jit(value_and_grad) step: {ref:.3f} ms/iteration "
-          f"(before {ref_before:.3f}, after {ref_after:.3f})")
-    print(f"ratio reference / outside: x{ref / outside:.1f} (target >= 5); "
-          f"outside / own: x{outside / own:.2f}; chunk used by the command: "
-          f"{rep['method_info']['config']['chunk']}")
-    return {"outside_ms": outside, "own_ms": own, "reference_ms": ref}
+    print(f"reference fused jit(value_and_grad) step: {ref:.3f} ms/iteration wall "
+          f"(before {ref_before:.3f}, after {ref_after:.3f}), {ref_cpu:.3f} ms CPU")
+    print(f"ratio reference / outside: x{ref / outside:.1f} wall, x{ref_cpu / outside_cpu:.1f} "
+          f"CPU (target >= 5); outside / own: x{outside / own:.2f}; chunk used by the "
+          f"command: {rep['method_info']['config']['chunk']}")
+    return {"outside_ms": outside, "outside_cpu_ms": outside_cpu, "own_ms": own,
+            "reference_ms": ref, "reference_cpu_ms": ref_cpu}
 
 
 def fmt_load() -> str:

@@ -616,7 +616,7 @@ class _LazyPayload:
             chunk = self.source.read_at(pos, step)
             pos += step
             try:
-                piece = decoder.decode(bytes(chunk), final=pos >= end).encode("latin1")
+                piece = decoder.decode(chunk, final=pos >= end).encode("latin1")
             except UnicodeError as err:
                 raise _Refused("array data is not latin-1 text") from err
             if size is None:
