@@ -24,7 +24,8 @@ The package re-exports everything; the code lives in one module per job:
 * ``_apply``: :func:`calibrate` -> (:class:`~core.data.ImuSamples`, :class:`CalibrationReport`).
 * ``_clock_offset``: :func:`estimate_clock_offset_from_counts` (raw counts vs VICON).
 * ``_fit`` / ``_fit_result``: :func:`fit_calibration`, :func:`fit_calibration_detailed`,
-  :class:`CalibrationFit`, :class:`SetFit`.
+  :class:`CalibrationFit`, :class:`SetFit`; the fit's steps in ``_fit_data`` (one recording
+  made ready), ``_fit_gyro`` and ``_fit_acc``.
 
 VICON body rates and the rate correlation are in :mod:`core.rates` (shared with
 :mod:`core.evaluation`); :func:`vicon_body_rates` is re-exported here.
