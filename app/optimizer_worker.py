@@ -1,34 +1,62 @@
 """Runs the step-wise :class:`core.optimizer.PGDOptimizer` in a worker thread for the app.
 
-The worker owns one optimizer per dataset. It calls ``run(chunk)`` repeatedly (``chunk``
-iterations fused per call), and after each chunk publishes a snapshot: the trajectory, the cost
-history and a status line. The GUI never touches the optimizer directly except through
-``set_learning_rate`` (thread-safe in core; it takes effect at the next chunk, no recompilation).
+The worker owns one optimizer per dataset. It calls ``run(n)`` repeatedly (``n <= chunk``
+iterations, one fused call each) and publishes a snapshot: the trajectory, the cost history
+(:class:`core.optimizer.CostRecord`, one per iteration) and a status line. The GUI never touches
+the optimizer directly except through ``set_learning_rate`` (thread-safe in core; it takes
+effect at the next call, no recompilation).
+
+Pace: with ``pace`` iterations per second the worker runs ``pace / 10`` iterations per call and
+waits between calls (on its own condition variable, so Pause, Reset and a new pace act at once),
+so a default run of 200 iterations at 20 it/s lasts 10 s and a learning-rate change lands inside
+it. ``pace=None`` runs at full speed (``chunk`` iterations per call, no waiting).
 
 A divergent run (non-finite trajectory or cost, or the optimizer's own ``diverged`` flag) pauses
 the worker and keeps the last finite trajectory as the estimate.
+
+JAX is imported (with :mod:`core.optimizer`) only when the first optimizer is built, in the
+worker thread, so importing this module is cheap.
 """
 
 from __future__ import annotations
 
 import atexit
+import collections
+import dataclasses
 import threading
 import time
 import weakref
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from core.data import ImuSamples
 
-#: Iterations per ``run`` call: learning-rate changes and Pause act at this granularity.
+if TYPE_CHECKING:
+    from core.optimizer import CostRecord, PGDOptimizer
+
+#: Most iterations per fused call: learning-rate changes and Pause act at this granularity.
 DEFAULT_CHUNK = 10
+
+#: Default pace, iterations per second: the default run (200 iterations) lasts about 10 s, long
+#: enough to steer the learning rate while it runs. ``None`` = as fast as possible.
+DEFAULT_PACE = 20.0
+
+#: Seconds of work per fused call when paced (pace 20 it/s -> 2 iterations every 0.1 s).
+PACE_TICK = 0.1
 
 #: Seconds between two published snapshots while running (the estimate is shown live, but
 #: copying the trajectory and the cost history after every fast chunk would be wasted work).
 PUBLISH_INTERVAL = 0.1
+
+#: Seconds over which the status line's iterations per second are measured.
+RATE_WINDOW = 1.0
+
+#: What the worker is doing; ``message`` says more.
+WorkerStatus = Literal["idle", "compiling", "running", "paused", "done", "converged",
+                       "diverged", "error"]
 
 _LIVE_WORKERS: weakref.WeakSet[OptimizerWorker] = weakref.WeakSet()
 _AT_EXIT_REGISTERED = False
@@ -39,7 +67,7 @@ def _join_workers_at_exit() -> None:
 
     A daemon thread that leaves XLA during interpreter finalisation aborts the whole process
     ("terminate called ... exception not rethrown", exit status 134), e.g. a dataset switch
-    or a test that ends while the previous optimiser still compiles. Registered after JAX is
+    or a test that ends while the previous optimizer still compiles. Registered after JAX is
     imported, so it runs before JAX's own exit handlers (atexit is last-in, first-out).
     """
     global _AT_EXIT_REGISTERED
@@ -55,61 +83,44 @@ def _join_workers_at_exit() -> None:
     atexit.register(join_all)
 
 
-def record_get(rec: Any, *names: str, default: Any = None) -> Any:
-    """Field of a cost-history record, whether it is a dict or an object."""
-    for n in names:
-        if isinstance(rec, dict) and n in rec:
-            return rec[n]
-        if hasattr(rec, n):
-            return getattr(rec, n)
-    return default
-
-
-def record_terms(rec: Any) -> dict[str, float]:
-    """Per-term cost values of a record (``{"motion": .., "gravity": ..}``)."""
-    terms = record_get(rec, "terms", "term_values", default=None)
-    if isinstance(terms, dict):
-        return {str(k): float(v) for k, v in terms.items()}
-    out = {}
-    for k in ("motion", "gravity"):
-        v = record_get(rec, k, f"{k}_cost", default=None)
-        if v is not None:
-            out[k] = float(v)
-    return out
-
-
 @dataclass(frozen=True)
 class OptimizerSnapshot:
-    """What the views show of the optimiser (immutable; replaced after every chunk).
+    """What the views show of the optimizer (immutable; replaced after every published chunk).
 
     Attributes:
         trajectory: (N, 4) last finite estimate, wxyz body -> world (None before any run).
-        history: cost records so far (iteration, total, per-term values, learning rate).
+        history: the optimizer's cost records so far (iteration, total, per-term values,
+            learning rate), increasing in iteration.
         iteration: iterations done.
         target: iterations requested by the last Run.
-        status: one of ``idle``, ``compiling``, ``running``, ``paused``, ``done``,
-            ``converged``, ``diverged``, ``error``.
+        status: what the worker is doing (:data:`WorkerStatus`).
         message: one line for the page.
         version: increases with every new trajectory.
+        learning_rate_changes: ``(iteration, learning rate)`` of every change since the last
+            reset; the new rate applies from the iteration after ``iteration``.
+        iterations_per_second: measured over the last second while running, else None.
     """
 
     trajectory: np.ndarray | None = None
-    history: tuple[Any, ...] = ()
+    history: tuple[CostRecord, ...] = ()
     iteration: int = 0
     target: int = 0
-    status: str = "idle"
+    status: WorkerStatus = "idle"
     message: str = "not started"
     version: int = 0
-    lr_changes: tuple[tuple[int, float], ...] = field(default=())
+    learning_rate_changes: tuple[tuple[int, float], ...] = ()
+    iterations_per_second: float | None = None
 
 
 class OptimizerWorker:
     """Drives one optimizer in a daemon thread.
 
     Args:
-        samples, q0: the dataset (calibrated samples, fixed first orientation).
+        samples, q0: the dataset (calibrated samples, fixed first orientation wxyz).
         on_update: called (from the worker thread) after every published snapshot.
-        chunk: iterations per ``run`` call.
+        chunk: most iterations per fused call (the compiled chunk length).
+        learning_rate: initial PGD step size.
+        pace: iterations per second, or None for full speed.
     """
 
     def __init__(
@@ -118,6 +129,8 @@ class OptimizerWorker:
         q0: np.ndarray,
         on_update: Callable[[OptimizerSnapshot], None] | None = None,
         chunk: int = DEFAULT_CHUNK,
+        learning_rate: float = 0.01,
+        pace: float | None = None,
     ) -> None:
         self.samples = samples
         self.q0 = np.asarray(q0, dtype=np.float64)
@@ -125,12 +138,18 @@ class OptimizerWorker:
         self._on_update = on_update
         self._lock = threading.RLock()
         self._wake = threading.Condition(self._lock)
-        self._opt: Any = None
-        self._config: dict[str, float] = {"learning_rate": 0.01, "w_motion": 1.0, "w_gravity": 1.0}
+        self._opt: PGDOptimizer | None = None
+        self._learning_rate = float(learning_rate)
+        self._motion_weight = 1.0
+        self._gravity_weight = 1.0
+        self._pace = _check_pace(pace)
+        self._pace_ref: tuple[float, int] | None = None  # (monotonic s, iteration) to pace from
+        self._recent: collections.deque[tuple[float, int]] = collections.deque()
         self._remaining = 0
         self._running = False
         self._closed = False
-        self._lr_changes: list[tuple[int, float]] = []
+        self._warm = False
+        self._learning_rate_changes: list[tuple[int, float]] = []
         self._last_publish = 0.0
         self.snapshot = OptimizerSnapshot()
         self.compile_seconds: float | None = None
@@ -149,8 +168,8 @@ class OptimizerWorker:
         self,
         iterations: int,
         learning_rate: float | None = None,
-        w_motion: float | None = None,
-        w_gravity: float | None = None,
+        motion_weight: float | None = None,
+        gravity_weight: float | None = None,
     ) -> None:
         """Run (or continue) ``iterations`` more iterations.
 
@@ -158,61 +177,79 @@ class OptimizerWorker:
         rate can change at any time.
         """
         with self._lock:
-            new_w = {
-                k: float(v)
-                for k, v in (("w_motion", w_motion), ("w_gravity", w_gravity))
-                if v is not None
-            }
-            if any(self._config[k] != v for k, v in new_w.items()):
-                self._config.update(new_w)
+            new_motion = self._motion_weight if motion_weight is None else float(motion_weight)
+            new_gravity = (self._gravity_weight if gravity_weight is None
+                           else float(gravity_weight))
+            if (new_motion, new_gravity) != (self._motion_weight, self._gravity_weight):
+                self._motion_weight, self._gravity_weight = new_motion, new_gravity
                 self._reset_locked()
             if learning_rate is not None:
                 self.set_learning_rate(learning_rate)
             self._remaining = max(0, int(iterations))
-            start = self._opt.iteration if self._opt is not None else 0
+            self._pace_ref = None
+            self._recent.clear()
+            opt = self._opt
+            start = opt.iteration if opt is not None else 0
             self._publish_locked(target=start + self._remaining,
-                                 status="running" if self._opt else "compiling",
-                                 message="running" if self._opt else "compiling the optimiser")
+                                 status="running" if opt else "compiling",
+                                 message="running" if opt else "compiling the optimizer",
+                                 iterations_per_second=None)
             self._running = self._remaining > 0
             self._wake.notify_all()
 
     def pause(self) -> None:
-        """Stop after the current chunk; ``run`` continues from there."""
+        """Stop after the current call; ``run`` continues from there."""
         with self._lock:
             self._running = False
-            if self._opt is not None and hasattr(self._opt, "stop"):
+            if self._opt is not None:
                 self._opt.stop()
             if self.snapshot.status in ("running", "compiling"):
-                self._publish_locked(status="paused", message=f"paused at iteration "
-                                     f"{self.snapshot.iteration}")
+                self._publish_locked(status="paused", iterations_per_second=None,
+                                     message=f"paused at iteration {self.snapshot.iteration}")
+            self._wake.notify_all()
 
     def reset(self) -> None:
-        """Discard the optimisation: back to plain integration, empty cost history."""
+        """Discard the optimization: back to plain integration, empty cost history."""
         with self._lock:
             self._running = False
-            if self._opt is not None and hasattr(self._opt, "stop"):
+            if self._opt is not None:
                 self._opt.stop()
             self._reset_locked()
             self._publish_locked(trajectory=None, history=(), iteration=0, target=0,
                                  status="idle", message="reset to plain integration",
-                                 version=self.snapshot.version + 1)
+                                 version=self.snapshot.version + 1, iterations_per_second=None)
+            self._wake.notify_all()
 
-    def set_learning_rate(self, lr: float) -> None:
-        """New step size; the optimizer uses it from its next chunk (no recompilation)."""
-        lr = float(lr)
+    def set_learning_rate(self, learning_rate: float) -> None:
+        """New step size; the optimizer uses it from its next call (no recompilation)."""
+        learning_rate = float(learning_rate)
         with self._lock:
-            if lr == self._config["learning_rate"]:
+            if learning_rate == self._learning_rate:
                 return
-            self._config["learning_rate"] = lr
+            self._learning_rate = learning_rate
             it = self._opt.iteration if self._opt is not None else self.snapshot.iteration
-            self._lr_changes.append((it, lr))
+            self._learning_rate_changes.append((it, learning_rate))
             if self._opt is not None:
-                self._opt.set_learning_rate(lr)
+                self._opt.set_learning_rate(learning_rate)
             self._publish_locked()
+
+    def set_pace(self, pace: float | None) -> None:
+        """Iterations per second from now on (None: full speed)."""
+        pace = _check_pace(pace)
+        with self._lock:
+            self._pace = pace
+            self._pace_ref = None
+            self._wake.notify_all()
 
     @property
     def learning_rate(self) -> float:
-        return self._config["learning_rate"]
+        """The step size of the next call."""
+        return self._learning_rate
+
+    @property
+    def pace(self) -> float | None:
+        """Iterations per second (None: full speed)."""
+        return self._pace
 
     @property
     def busy(self) -> bool:
@@ -222,7 +259,7 @@ class OptimizerWorker:
         with self._lock:
             self._closed = True
             self._running = False
-            if self._opt is not None and hasattr(self._opt, "stop"):
+            if self._opt is not None:
                 self._opt.stop()
             self._wake.notify_all()
 
@@ -230,53 +267,24 @@ class OptimizerWorker:
         self._thread.join(timeout)
 
     # ----------------------------------------------------------------- worker thread
-    _warm = False
-
     def _reset_locked(self) -> None:
         self._opt = None
-        self._lr_changes = []
+        self._learning_rate_changes = []
         self._warm = True  # rebuild (and re-warm) in the background
 
-    def _build(self) -> Any:
+    def _build(self) -> PGDOptimizer:
         from core.optimizer import PGDConfig, PGDOptimizer
 
         _join_workers_at_exit()
-
-        cfg = self._make_config(PGDConfig)
+        # tol 0: the app decides when to stop (iterations, Pause).
+        cfg = dataclasses.replace(PGDConfig(), learning_rate=self._learning_rate, tol=0.0,
+                                  chunk=self.chunk, motion_weight=self._motion_weight,
+                                  gravity_weight=self._gravity_weight)
         t = time.perf_counter()
         opt = PGDOptimizer(self.samples, self.q0, cfg)
-        for name in ("compile", "warm_up", "warmup"):
-            fn = getattr(opt, name, None)
-            if callable(fn):
-                fn()
-                break
+        opt.compile()
         self.compile_seconds = time.perf_counter() - t
         return opt
-
-    def _make_config(self, config_cls: Any) -> Any:
-        import dataclasses
-        import inspect
-
-        try:
-            names = {f.name for f in dataclasses.fields(config_cls)}
-        except TypeError:
-            names = set(inspect.signature(config_cls).parameters)
-        aliases = {
-            "learning_rate": ("learning_rate", "lr", "alpha"),
-            "w_motion": ("w_motion", "motion_weight", "weight_motion"),
-            "w_gravity": ("w_gravity", "gravity_weight", "weight_gravity"),
-        }
-        kwargs: dict[str, Any] = {}
-        for key, options in aliases.items():
-            for opt_name in options:
-                if opt_name in names:
-                    kwargs[opt_name] = self._config[key]
-                    break
-        if "tol" in names:
-            kwargs["tol"] = 0.0  # the app decides when to stop
-        if "chunk" in names:
-            kwargs["chunk"] = self.chunk
-        return config_cls(**kwargs)
 
     def _loop(self) -> None:
         while True:
@@ -289,45 +297,77 @@ class OptimizerWorker:
                     return
                 need_build = self._opt is None
             if need_build:
-                try:
-                    opt = self._build()
-                except Exception as err:  # report, keep the server alive
-                    with self._lock:
-                        self._running = False
-                        self._warm = False
-                        self._publish_locked(status="error", message=f"optimiser: {err}")
-                    continue
-                with self._lock:
-                    self._warm = False
-                    if self._opt is None:
-                        self._opt = opt
-                        self._opt.set_learning_rate(self._config["learning_rate"])
-                        if self.snapshot.status == "compiling":
-                            self._publish_locked(status="running", message="running")
-                        elif self.snapshot.status == "idle":
-                            self._publish_locked(message="ready: press Run")
+                self._build_and_install()
                 continue
             with self._lock:
-                if not self._running or self._opt is None:
-                    continue
                 opt = self._opt
-                n = min(self.chunk, self._remaining)
+                if not self._running or opt is None:
+                    continue
+                delay = self._pace_delay_locked(opt.iteration)
+                if delay > 0:
+                    self._wake.wait(delay)  # Pause / Reset / a new pace wake it early
+                    continue
+                n = self.chunk if self._pace is None else max(
+                    1, min(self.chunk, round(self._pace * PACE_TICK)))
+                n = min(n, self._remaining)
             try:
                 opt.run(n)
             except Exception as err:
                 with self._lock:
                     self._running = False
-                    self._publish_locked(status="error", message=f"optimiser: {err}")
+                    self._publish_locked(status="error", message=f"optimizer: {err}")
                 continue
             self._after_chunk(opt, n)
 
-    def _after_chunk(self, opt: Any, n: int) -> None:
+    def _build_and_install(self) -> None:
+        try:
+            opt = self._build()
+        except Exception as err:  # report, keep the server alive
+            with self._lock:
+                self._running = False
+                self._warm = False
+                self._publish_locked(status="error", message=f"optimizer: {err}")
+            return
+        with self._lock:
+            self._warm = False
+            if self._opt is None:
+                self._opt = opt
+                opt.set_learning_rate(self._learning_rate)
+                if self.snapshot.status == "compiling":
+                    self._publish_locked(status="running", message="running")
+                elif self.snapshot.status == "idle":
+                    self._publish_locked(message="ready: press Run")
+
+    def _pace_delay_locked(self, iteration: int) -> float:
+        """Seconds to wait before the next call so the run keeps to ``pace`` (0: go now)."""
+        if self._pace is None:
+            return 0.0
+        now = time.monotonic()
+        if self._pace_ref is None:
+            self._pace_ref = (now, iteration)
+        t_ref, it_ref = self._pace_ref
+        delay = t_ref + (iteration - it_ref) / self._pace - now
+        if delay < -0.5:  # fell behind (slow machine): pace from here, no catch-up burst
+            self._pace_ref = (now, iteration)
+            return 0.0
+        return delay
+
+    def _rate_locked(self, iteration: int) -> float | None:
+        now = time.monotonic()
+        self._recent.append((now, iteration))
+        while len(self._recent) > 2 and now - self._recent[1][0] >= RATE_WINDOW:
+            self._recent.popleft()
+        (t0, i0), (t1, i1) = self._recent[0], self._recent[-1]
+        return (i1 - i0) / (t1 - t0) if t1 - t0 > 0.05 else self.snapshot.iterations_per_second
+
+    def _after_chunk(self, opt: PGDOptimizer, n: int) -> None:
         with self._lock:
             if opt is not self._opt:
                 return
             self._remaining = max(0, self._remaining - n)
-            ending = (self._remaining == 0 or not self._running or bool(opt.diverged)
-                      or bool(getattr(opt, "converged", False)))
+            rate = self._rate_locked(opt.iteration)
+            ending = (self._remaining == 0 or not self._running or opt.diverged
+                      or opt.converged)
             now = time.monotonic()
             if not ending and now - self._last_publish < PUBLISH_INTERVAL:
                 return  # fast chunks: publish ~10 times a second, not after every chunk
@@ -336,46 +376,60 @@ class OptimizerWorker:
             traj, history = opt.snapshot()
             traj = np.asarray(traj, dtype=np.float64)
         except Exception:  # non-finite state: keep the last published estimate
-            traj, history = None, tuple(opt.cost_history)
+            traj, history = None, opt.cost_history
         with self._lock:
             if opt is not self._opt:  # reset meanwhile
                 return
-            it = int(record_get(history[-1], "iteration")) if history else 0
-            last_total = float(record_get(history[-1], "total")) if history else 0.0
+            it = history[-1].iteration if history else 0
+            last_total = history[-1].total if history else 0.0
             finite = traj is not None and bool(np.isfinite(traj).all())
-            diverged = bool(opt.diverged) or not finite or not np.isfinite(last_total)
+            diverged = opt.diverged or not finite or not np.isfinite(last_total)
             if diverged:
                 self._running = False
-                lr = self._config["learning_rate"]
-                why = str(opt.status) if opt.diverged else (
-                    f"diverged at iteration {it} (learning rate {lr:g}): the cost became NaN")
+                why = opt.status if opt.diverged else (
+                    f"diverged at iteration {it} (learning rate {self._learning_rate:g}): "
+                    "the cost became NaN")
                 changes: dict[str, Any] = {}
                 if finite:  # core restored the last good iterate
                     changes = {"trajectory": traj, "version": self.snapshot.version + 1}
                 self._publish_locked(
                     history=history, iteration=it, status="diverged",
+                    iterations_per_second=None,
                     message=f"{why} The last good estimate is kept; lower the learning rate "
                             "and press Run, or Reset.", **changes,
                 )
                 return
-            if bool(getattr(opt, "converged", False)):
+            status: WorkerStatus
+            if opt.converged:
                 self._running = False
-                status, msg = "converged", str(opt.status)
+                status, msg = "converged", opt.status
             elif self._remaining == 0:
                 self._running = False
                 status, msg = "done", f"{it} iterations, cost {last_total:.6g}"
             elif self._running:
+                per_s = f", {rate:.1f} it/s" if rate is not None else ""
                 status, msg = "running", (f"iteration {it} / {self.snapshot.target}, cost "
-                                          f"{last_total:.6g}")
+                                          f"{last_total:.6g}{per_s}")
             else:
                 status, msg = "paused", f"paused at iteration {it}"
             self._publish_locked(trajectory=traj, history=history, iteration=it,
                                  status=status, message=msg,
-                                 version=self.snapshot.version + 1)
+                                 version=self.snapshot.version + 1,
+                                 iterations_per_second=rate if status == "running" else None)
 
     def _publish_locked(self, **changes: Any) -> None:
-        fields = {**self.snapshot.__dict__, **changes, "lr_changes": tuple(self._lr_changes)}
-        self.snapshot = OptimizerSnapshot(**fields)
+        self.snapshot = dataclasses.replace(
+            self.snapshot, **changes,
+            learning_rate_changes=tuple(self._learning_rate_changes))
         cb = self._on_update
         if cb is not None:
             cb(self.snapshot)
+
+
+def _check_pace(pace: float | None) -> float | None:
+    if pace is None:
+        return None
+    pace = float(pace)
+    if not (np.isfinite(pace) and pace > 0):
+        raise ValueError(f"pace must be a positive number of iterations per second, got {pace}")
+    return pace

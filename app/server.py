@@ -4,7 +4,7 @@ Threads (see ``docs/app.md``):
 
 * viser's own server thread (websocket event loop) and its callback thread pool: GUI callbacks
   call :class:`AppState` handlers; nothing heavy runs on the event loop.
-* the optimiser worker, the stitch worker and the timeline player (daemon threads).
+* the optimizer worker, the stitch worker and the timeline player (daemon threads).
 * one *refresh* thread here: state changes only mark topics dirty; this thread redraws them
   at a throttled rate per topic (3D poses ~30 Hz, plots ~5 Hz, panorama preview ~4 Hz, metrics
   ~1 Hz) and does the image encoding (camera frame, panorama JPEG) off the event loop.
@@ -196,7 +196,7 @@ def create_app(
 ) -> ImuPanoramaApp:
     """Build the state and the app; the first dataset loads while the page is already up.
 
-    With ``background`` (default) the dataset loads and the optimiser compiles in a thread, so
+    With ``background`` (default) the dataset loads and the optimizer compiles in a thread, so
     the page answers at once and fills in within seconds; tests pass ``False`` to wait.
     """
     loaders = dataset_loaders(data_dir)

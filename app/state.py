@@ -2,12 +2,12 @@
 
 One :class:`AppState` is shared by every browser tab, so all tabs see the same dataset, time,
 estimate, cost history and panorama. GUI callbacks call the handler methods below; the state
-changes, then notifies listeners with the names of the *topics* that changed (``"dataset"``,
-``"time"``, ``"estimate"``, ``"cost"``, ``"panorama"``, ``"status"``). The viser side
+changes, then notifies listeners with the names of the *topics* that changed (:data:`Topic`:
+``"dataset"``, ``"time"``, ``"estimate"``, ``"cost"``, ``"panorama"``, ``"status"``). The viser side
 (:mod:`app.server`) coalesces those notifications and redraws at a throttled rate, so a worker
 that publishes 100 times a second does not flood the browsers.
 
-Threads: the optimiser (:mod:`app.optimizer_worker`), the stitcher (:mod:`app.stitch_worker`)
+Threads: the optimizer (:mod:`app.optimizer_worker`), the stitcher (:mod:`app.stitch_worker`)
 and the timeline player (:mod:`app.timeline`) each run in their own daemon thread; loading a
 dataset runs in the caller's thread (viser runs callbacks in a thread pool, not on its event
 loop).
@@ -20,20 +20,25 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-import cv2
 import numpy as np
 
 from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, build_dataset, load_uploaded
-from app.optimizer_worker import OptimizerSnapshot, OptimizerWorker
+from app.optimizer_worker import DEFAULT_PACE, OptimizerSnapshot, OptimizerWorker
 from app.stitch_worker import StitchProgress, StitchWorker
 from app.timeline import Player
 from core import quaternion as Q
 from core.data import Camera, ImuSamples, RawImu, Vicon
 from core.errors import DataError, ImuPanoramaError
 
-Listener = Callable[[set[str]], None]
+#: What changed; listeners redraw the views that show it.
+Topic = Literal["dataset", "time", "estimate", "cost", "panorama", "status"]
+
+Listener = Callable[[set[Topic]], None]
+
+#: Accepted PGD learning rates (the GUI offers 1e-5 .. 1e-1).
+LEARNING_RATE_RANGE = (1e-7, 1.0)
 
 #: Projections offered in the "Projection" dropdown.
 PROJECTIONS: tuple[str, ...] = ("spherical", "cylindrical")
@@ -75,6 +80,8 @@ class AppState:
         self.stitcher: StitchWorker | None = None
         self.projection = PROJECTIONS[0]
         self.follow_timeline = True
+        self.pace: float | None = DEFAULT_PACE  # optimizer iterations per second (None: max)
+        self._last_opt_version = -1
         self._stitched_version = -1
         self._metrics_cache: tuple[int, dict[str, Any]] | None = None
         self.player = Player(lambda: self.time, lambda: self.duration, self.set_time,
@@ -84,7 +91,7 @@ class AppState:
     def add_listener(self, fn: Listener) -> None:
         self._listeners.append(fn)
 
-    def _notify(self, topics: set[str]) -> None:
+    def _notify(self, topics: set[Topic]) -> None:
         for fn in list(self._listeners):
             fn(set(topics))
 
@@ -94,7 +101,7 @@ class AppState:
         return list(self.loaders)
 
     def start(self, name: str | None = None) -> None:
-        """Load the first (or named) dataset and warm the optimiser up in the background."""
+        """Load the first (or named) dataset and warm the optimizer up in the background."""
         self.select_dataset(name or next(iter(self.loaders)))
 
     def select_dataset(self, name: str) -> Dataset:
@@ -115,7 +122,7 @@ class AppState:
         return loaded
 
     def _load_camera(self, ds: Dataset, loader: Callable[[], Camera | None]) -> None:
-        # Let the JIT warm-up have the CPU first (2 cores): the optimiser is what makes the
+        # Let the JIT warm-up have the CPU first (2 cores): the optimizer is what makes the
         # page usable, the camera only fills the panorama.
         end = time.monotonic() + 30.0
         while time.monotonic() < end and self.dataset is ds:
@@ -133,7 +140,7 @@ class AppState:
         self.attach_camera(ds, cam)
 
     def attach_camera(self, ds: Dataset, camera: Camera | None) -> None:
-        """Give dataset ``ds`` its camera frames (keeps the optimiser and its estimate)."""
+        """Give dataset ``ds`` its camera frames (keeps the optimizer and its estimate)."""
         import dataclasses
 
         with self._lock:
@@ -154,7 +161,7 @@ class AppState:
         self._notify({"dataset", "time", "panorama"})
 
     def set_dataset(self, ds: Dataset) -> None:
-        """Make ``ds`` current: new optimiser and stitcher, time back to 0."""
+        """Make ``ds`` current: new optimizer and stitcher, time back to 0."""
         with self._lock:
             self.player.pause()
             old_opt, old_st = self.optimizer, self.stitcher
@@ -164,7 +171,8 @@ class AppState:
             self.time = 0.0
             self.camera_pending = False
             self._metrics_cache = None
-            self.optimizer = OptimizerWorker(ds.samples, ds.q0, on_update=self._on_optimizer)
+            self.optimizer = OptimizerWorker(ds.samples, ds.q0, on_update=self._on_optimizer,
+                                             pace=self.pace)
             self.optimizer.warm_up()
             self.stitcher = None
             if ds.camera is not None and len(ds.camera) > 0:
@@ -243,7 +251,7 @@ class AppState:
     # ------------------------------------------------------------------ views' queries
     @property
     def estimate(self) -> np.ndarray:
-        """(N, 4) current estimate: the optimiser's last good trajectory, else integration."""
+        """(N, 4) current estimate: the optimizer's last good trajectory, else integration."""
         ds = self.dataset
         assert ds is not None
         snap = self.optimizer.snapshot if self.optimizer else None
@@ -336,24 +344,35 @@ class AppState:
         self._metrics_cache = (version, out)
         return out
 
-    # ------------------------------------------------------------------ optimiser
+    # ------------------------------------------------------------------ optimizer
     def run_optimizer(self, iterations: int, learning_rate: float,
-                      w_motion: float = 1.0, w_gravity: float = 1.0) -> None:
-        """Run (or continue) PGD for ``iterations`` more iterations in the worker."""
+                      motion_weight: float = 1.0, gravity_weight: float = 1.0) -> None:
+        """Run (or continue) PGD for ``iterations`` more iterations in the worker, at
+        :attr:`pace` iterations per second."""
         if self.optimizer is None:
             raise DataError(None, "no dataset loaded")
-        if not 1e-7 <= learning_rate <= 1.0:
-            raise DataError("Learning rate", f"{learning_rate:g} is outside [1e-7, 1]")
+        _check_learning_rate(learning_rate)
         if iterations < 1:
             raise DataError("Iterations", "must be at least 1")
-        self.optimizer.run(iterations, learning_rate, w_motion, w_gravity)
+        self.optimizer.run(iterations, learning_rate, motion_weight, gravity_weight)
 
-    def set_learning_rate(self, lr: float) -> None:
-        """Change the step size; a running optimiser uses it from its next chunk."""
-        if not 1e-7 <= lr <= 1.0:
-            raise DataError("Learning rate", f"{lr:g} is outside [1e-7, 1]")
+    def set_learning_rate(self, learning_rate: float) -> None:
+        """Change the step size; a running optimizer uses it from its next chunk."""
+        _check_learning_rate(learning_rate)
         if self.optimizer is not None:
-            self.optimizer.set_learning_rate(lr)
+            self.optimizer.set_learning_rate(learning_rate)
+        self._notify({"status"})
+
+    def set_pace(self, iterations_per_second: float | None) -> None:
+        """Optimizer speed in iterations per second (None: as fast as possible); acts at once,
+        also on a running optimizer."""
+        if iterations_per_second is not None and not (
+                np.isfinite(iterations_per_second) and iterations_per_second > 0):
+            raise DataError("Pace", f"{iterations_per_second} is not a positive number of "
+                            "iterations per second")
+        self.pace = None if iterations_per_second is None else float(iterations_per_second)
+        if self.optimizer is not None:
+            self.optimizer.set_pace(self.pace)
         self._notify({"status"})
 
     def pause_optimizer(self) -> None:
@@ -365,8 +384,8 @@ class AppState:
             self.optimizer.reset()
 
     def _on_optimizer(self, snap: OptimizerSnapshot) -> None:
-        topics = {"cost", "status"}
-        if snap.version != getattr(self, "_last_opt_version", -1):
+        topics: set[Topic] = {"cost", "status"}
+        if snap.version != self._last_opt_version:
             self._last_opt_version = snap.version
             topics.add("estimate")
         self._maybe_restitch(snap)
@@ -402,7 +421,7 @@ class AppState:
             st.set_target_time(ds.t0 + self.time)
 
     def _maybe_restitch(self, snap: OptimizerSnapshot, force: bool = False) -> None:
-        """Refill the panorama with a new estimate, at most when the optimiser is idle."""
+        """Refill the panorama with a new estimate, at most when the optimizer is idle."""
         st, ds = self.stitcher, self.dataset
         if st is None or ds is None or snap.version == self._stitched_version:
             return
@@ -423,6 +442,8 @@ class AppState:
         if img is None:
             raise DataError(None, "the panorama is empty: play the timeline or press "
                             "Stitch all frames first")
+        import cv2  # PNG encoding only: not needed for the first page
+
         if img.ndim == 3 and img.shape[2] == 4:
             bgr = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGBA2BGRA)
         else:
@@ -472,3 +493,9 @@ class AppState:
         self.player.join(timeout)
         for w in workers:
             w.join(timeout)
+
+
+def _check_learning_rate(learning_rate: float) -> None:
+    lo, hi = LEARNING_RATE_RANGE
+    if not lo <= learning_rate <= hi:
+        raise DataError("Learning rate", f"{learning_rate:g} is outside [{lo:g}, {hi:g}]")

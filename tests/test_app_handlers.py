@@ -1,6 +1,6 @@
 """The app's state and handlers without a browser (app.state, app.dataset, app.server).
 
-A short synthetic rig (12 s, camera at 8 Hz) keeps these fast; the optimiser is the real
+A short synthetic rig (12 s, camera at 8 Hz) keeps these fast; the optimizer is the real
 :class:`core.optimizer.PGDOptimizer` driven by the app's worker thread.
 """
 
@@ -43,6 +43,7 @@ def dataset(rig):
 @pytest.fixture()
 def state(dataset, tmp_path):
     st = AppState({"rig": lambda: dataset}, export_dir=tmp_path, panorama_width=PANO_W)
+    st.set_pace(None)  # full speed: these tests are about results, not the pace
     st.start()
     yield st
     st.close()
@@ -58,7 +59,7 @@ def wait_for(cond, timeout: float = 60.0, what: str = "condition") -> None:
 
 
 def wait_optimizer_idle(st: AppState, timeout: float = 120.0) -> None:
-    wait_for(lambda: st.snapshot.status not in ("running", "compiling"), timeout, "optimiser")
+    wait_for(lambda: st.snapshot.status not in ("running", "compiling"), timeout, "optimizer")
 
 
 # ----------------------------------------------------------------------------- timeline
@@ -105,24 +106,21 @@ def test_player_advances_time_and_loops(state):
     assert state.time == t  # paused means paused
 
 
-# ----------------------------------------------------------------------------- optimiser
+# ----------------------------------------------------------------------------- optimizer
 def test_learning_rate_change_during_a_run_is_recorded(state):
-    from app.optimizer_worker import record_get
-
     state.run_optimizer(100_000, 0.01)  # far more than needed: Pause ends it
     wait_for(lambda: state.snapshot.iteration >= 30, 120.0, "30 iterations")
     state.set_learning_rate(0.02)
-    changed_at = state.snapshot.lr_changes[-1][0]
+    changed_at = state.snapshot.learning_rate_changes[-1][0]
     assert state.snapshot.status == "running"
     wait_for(lambda: state.snapshot.iteration >= changed_at + 30, 60.0, "30 more iterations")
     state.pause_optimizer()
     wait_optimizer_idle(state)
     snap = state.snapshot
     assert snap.status == "paused"
-    its = [int(record_get(r, "iteration")) for r in snap.history]
+    its = [r.iteration for r in snap.history]
     assert its == sorted(its) and len(set(its)) == len(its)
-    lrs = {int(record_get(r, "iteration")): float(record_get(r, "learning_rate"))
-           for r in snap.history[1:]}  # record 0 is the initial cost
+    lrs = {r.iteration: r.learning_rate for r in snap.history[1:]}  # record 0: initial cost
     assert lrs[its[1]] == pytest.approx(0.01)
     assert lrs[its[-1]] == pytest.approx(0.02)
     # it took effect at the next chunk, not retroactively
@@ -188,9 +186,7 @@ def test_concurrent_scrubbing_and_learning_rate_changes_keep_state_consistent(st
         t.join(60)
     wait_optimizer_idle(state)
     assert not errors
-    from app.optimizer_worker import record_get
-
-    its = [int(record_get(r, "iteration")) for r in state.snapshot.history]
+    its = [r.iteration for r in state.snapshot.history]
     assert its == sorted(its)
     assert np.isfinite(state.estimate).all()
     assert state.estimate.shape == state.dataset.integration.shape
@@ -402,3 +398,33 @@ def test_stitch_worker_panorama_equals_adding_the_frames_in_order(rig):
             ref.add(np.ascontiguousarray(cam.frames[k]), Q.to_matrix(q[k]))
     assert ref.frames_added > 0.9 * len(cam)
     np.testing.assert_array_equal(got, ref.image())
+
+
+def test_pace_spreads_a_run_over_time_and_max_runs_at_full_speed(state):
+    state.set_pace(50.0)  # 30 iterations -> 0.6 s
+    t0 = time.monotonic()
+    state.run_optimizer(30, 0.01)
+    seen_rate = []
+    while state.snapshot.status in ("running", "compiling") and time.monotonic() - t0 < 30:
+        if state.snapshot.iterations_per_second is not None:
+            seen_rate.append(state.snapshot.iterations_per_second)
+        time.sleep(0.02)
+    paced = time.monotonic() - t0
+    assert state.snapshot.status == "done" and state.snapshot.iteration == 30
+    assert paced >= 0.5, f"30 iterations at 50 it/s took only {paced:.2f} s"
+    assert seen_rate and 20.0 < float(np.median(seen_rate)) < 80.0, seen_rate
+    assert "it/s" not in state.snapshot.message  # only while running
+    # Pause acts during the wait between calls; "max" then finishes without waiting
+    state.set_pace(1.0)
+    state.run_optimizer(1000, 0.01)
+    wait_for(lambda: state.snapshot.iteration >= 31, 10, "the first paced call")
+    state.pause_optimizer()
+    time.sleep(0.3)
+    assert state.snapshot.status == "paused" and state.snapshot.iteration <= 32
+    state.set_pace(None)
+    t1 = time.monotonic()
+    state.run_optimizer(200, 0.01)
+    wait_optimizer_idle(state)
+    assert state.snapshot.status == "done" and time.monotonic() - t1 < 10.0
+    with pytest.raises(DataError, match="Pace"):
+        state.set_pace(0.0)

@@ -149,14 +149,15 @@ def test_learning_rate_change_during_a_run_is_recorded(app, page):
     iters.fill("100000")
     iters.press("Enter")
     panel = app.optimizer_panel
-    wait_for(lambda: panel.iterations.value == 100000 and panel.lr.value == pytest.approx(0.005),
+    wait_for(lambda: panel.gui_iterations.value == 100000
+                     and panel.gui_learning_rate.value == pytest.approx(0.005),
              10, "the inputs to reach the server")
     button(page, "Run").click()
     wait_for(lambda: st.snapshot.iteration >= 20, 60, "20 iterations")
     lr.fill("0.02")
     lr.press("Enter")
     wait_for(lambda: st.optimizer.learning_rate == pytest.approx(0.02), 10, "new learning rate")
-    changed_at = st.optimizer.snapshot.lr_changes[-1][0]
+    changed_at = st.optimizer.snapshot.learning_rate_changes[-1][0]
     wait_for(lambda: st.snapshot.iteration >= changed_at + 30, 60, "30 more iterations")
     button(page, "Pause").click()
     wait_for(lambda: st.snapshot.status == "paused", 20, "pause")
@@ -168,7 +169,7 @@ def test_learning_rate_change_during_a_run_is_recorded(app, page):
     # records up to the change used the old rate (record 0 is the initial cost)
     assert all(r.learning_rate == pytest.approx(0.005) for r in hist[1:]
                if r.iteration <= changed_at)
-    assert st.optimizer.snapshot.lr_changes[-1][1] == pytest.approx(0.02)
+    assert st.optimizer.snapshot.learning_rate_changes[-1][1] == pytest.approx(0.02)
     # the cost plot carries the learning-rate series that marks the change
     lr_series = app.plots.cost.data[4]
     assert np.nanmin(lr_series) == pytest.approx(0.005) and np.nanmax(lr_series) == pytest.approx(

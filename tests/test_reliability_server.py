@@ -226,6 +226,7 @@ def app(export_dir: Path) -> Any:
     """The default app (synthetic rig with camera) on a free loopback port."""
     a = create_app(None, port=0, export_dir=export_dir, upload_limit=3_000_000,
                    panorama_width=960, background=False)
+    a.state.set_pace(None)  # full speed: the load test stresses the optimizer too
     t0 = time.monotonic()
     while (a.state.camera_pending or a.state.stitcher is None) and time.monotonic() - t0 < 120:
         time.sleep(0.2)
@@ -640,7 +641,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     assert all(b >= a for a, b in zip(stats["iterations"], stats["iterations"][1:],
                                       strict=False))
     _check_snapshot(state.snapshot, n)
-    lr_gui = app.optimizer_panel.lr.value
+    lr_gui = app.optimizer_panel.gui_learning_rate.value
     lr_worker = state.optimizer.learning_rate
     lr_core = state.optimizer._opt.learning_rate if state.optimizer._opt is not None else lr_worker
     assert lr_gui == lr_worker == lr_core, (lr_gui, lr_worker, lr_core)

@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import viser
 
-from app.optimizer_worker import record_get, record_terms
 from app.rig_model import COLORS, hex_color
 from app.scene import NAMES
 from app.state import AppState
@@ -143,11 +142,10 @@ class PlotsPanel:
         idx = np.unique(np.linspace(0, len(hist) - 1, min(len(hist), MAX_COST_POINTS))
                         .round().astype(int))
         recs = [hist[i] for i in idx]
-        it = np.array([float(record_get(r, "iteration", default=i))
-                       for i, r in zip(idx, recs, strict=True)])
-        total = np.array([float(record_get(r, "total", "cost", default=np.nan)) for r in recs])
-        terms = [record_terms(r) for r in recs]
-        motion = np.array([d.get("motion", np.nan) for d in terms])
-        gravity = np.array([d.get("gravity", np.nan) for d in terms])
-        lr = np.array([float(record_get(r, "learning_rate", "lr", default=np.nan)) for r in recs])
-        self.cost.data = (it, total, motion, gravity, lr)
+        nan = float("nan")
+        it = np.array([r.iteration for r in recs], dtype=np.float64)
+        total = np.array([r.total for r in recs])
+        motion = np.array([r.terms.get("motion", nan) for r in recs])
+        gravity = np.array([r.terms.get("gravity", nan) for r in recs])
+        learning_rate = np.array([r.learning_rate for r in recs])
+        self.cost.data = (it, total, motion, gravity, learning_rate)
