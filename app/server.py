@@ -31,6 +31,7 @@ from app.panels.plots import PlotsPanel
 from app.panels.timeline import TimelinePanel
 from app.scene import SceneView
 from app.state import AppState
+from app.upload_limit import limit_uploads
 
 log = logging.getLogger("imu_panorama.app")
 
@@ -71,6 +72,7 @@ class ImuPanoramaApp:
                                         verbose=verbose)
         self.server.gui.configure_theme(control_width="large", dark_mode=False,
                                         show_logo=False)
+        limit_uploads(self.server, state.upload_limit, self._upload_refused)
         main_panel = self.server.gui.main_panel
         main_panel.dock_right()
         main_panel.set_width(400)
@@ -114,6 +116,13 @@ class ImuPanoramaApp:
         with self._cv:
             self._dirty |= topics
             self._cv.notify()
+
+    def _upload_refused(self, client: viser.ClientHandle | None, filename: str,
+                        reason: str) -> None:
+        if client is not None:  # only the uploading tab is told
+            from app.panels.common import notify
+
+            notify(self.server, client, "Upload", f"{filename}: {reason}", error=True)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         client.camera.position = (3.6, -1.2, 2.0)

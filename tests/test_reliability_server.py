@@ -348,6 +348,49 @@ def test_uploads_over_the_limit_hostile_or_broken_are_refused_and_keep_the_datas
     assert state.dataset.name == before.name
 
 
+def test_uploads_are_refused_by_declared_size_before_viser_buffers_them(
+        app: ImuPanoramaApp) -> None:
+    """viser buffers every part until the last one: the guard (app.upload_limit) refuses a
+    transfer declared above the limit at its first message, drops the parts that follow
+    unread, and drops a transfer whose client sends more than it declared."""
+    state = app.state
+    before = state.dataset
+    buffered = app.server.gui._current_file_upload_states
+    limit = state.upload_limit
+    big = os.urandom(512 * 1024)
+
+    async def scenario() -> None:
+        c = await WireClient(app.port, "uploader").connect()
+        try:
+            comp, tid = c.uuid_of("Upload camera"), str(uuid.uuid4())
+            n_parts = 2 * limit // len(big) + 1  # declared (and sent): twice the limit
+            t0 = time.monotonic()
+            await c.ws.send(encode(vm.FileTransferStartUpload(
+                comp, tid, "huge_cam.p", "application/octet-stream", n_parts,
+                n_parts * len(big))))
+            for i in range(n_parts):
+                await c.ws.send(encode(vm.FileTransferPart(comp, tid, i, big)))
+                assert tid not in buffered  # nothing of it is kept
+            n = await c.wait_notification(lambda n: n["t"] >= t0 and "huge_cam.p" in n["body"])
+            assert n["color"] == "red" and "before transfer" in n["body"], n
+            # a client that declares a small file and sends more is dropped at the first
+            # excess byte
+            tid2 = str(uuid.uuid4())
+            t0 = time.monotonic()
+            await c.ws.send(encode(vm.FileTransferStartUpload(
+                comp, tid2, "liar.p", "application/octet-stream", 4, 4 * 1024)))
+            await c.ws.send(encode(vm.FileTransferPart(comp, tid2, 0, big)))
+            n = await c.wait_notification(lambda n: n["t"] >= t0 and "liar.p" in n["body"])
+            assert "more bytes than it declared" in n["body"], n
+            assert tid2 not in buffered
+            assert state.dataset is before
+        finally:
+            await c.close()
+
+    run(scenario(), 120)
+    assert not buffered
+
+
 # --------------------------------------------------------------------------------------------
 # exports
 
