@@ -106,7 +106,7 @@ class OptimizerSnapshot:
     iteration: int = 0
     target: int = 0
     status: WorkerStatus = "idle"
-    message: str = "not started"
+    message: str = "not compiled yet (compiles in the background; Run starts it at once)"
     version: int = 0
     learning_rate_changes: tuple[tuple[int, float], ...] = ()
     iterations_per_second: float | None = None

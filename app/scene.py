@@ -5,7 +5,7 @@ Scene tree::
     /grid                    world xy grid, z up
     /world                   world axes at the origin
     /estimate                frame (wxyz = estimate at the current time)
-    /estimate/rig            trimesh rig (orange board)
+    /estimate/rig/...        rig model (orange board, camera body, lens)
     /estimate/camera         camera frustum showing the current camera image
     /vicon, /vicon/rig       VICON (green)      } beside the estimate, or overlaid on it
     /integration, .../rig    integration (blue) }  ("Overlay frames")
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import viser
 
-from app.rig_model import COLORS, make_rig_mesh
+from app.rig_model import COLORS, make_rig_parts
 from core import quaternion as Q
 
 #: Display names of the three sources (legend, labels, plot series).
@@ -49,14 +49,17 @@ class SceneView:
         scene.add_frame("/world", axes_length=0.25, axes_radius=0.01, position=(-0.9, 0, -0.5))
         scene.add_label("/world/label", "world (z up)", position=(0.0, 0.0, 0.3))
         self.frames: dict[str, viser.FrameHandle] = {}
-        self.rigs: dict[str, viser.GlbHandle] = {}
+        self.rigs: dict[str, viser.FrameHandle] = {}
         self.labels: dict[str, viser.LabelHandle] = {}
         for name, pos in BESIDE.items():
             self.frames[name] = scene.add_frame(
                 f"/{name}", axes_length=0.45, axes_radius=0.012, origin_radius=0.05,
                 origin_color=COLORS[name], position=pos,
             )
-            self.rigs[name] = scene.add_mesh_trimesh(f"/{name}/rig", make_rig_mesh(COLORS[name]))
+            self.rigs[name] = scene.add_frame(f"/{name}/rig", show_axes=False)
+            for part in make_rig_parts(COLORS[name]):
+                scene.add_mesh_simple(f"/{name}/rig/{part.name}", part.vertices, part.faces,
+                                      color=part.color, flat_shading=True)
             self.labels[name] = scene.add_label(f"/{name}/label", NAMES[name],
                                                 position=(0.0, 0.0, 0.35))
         self.frustum = scene.add_camera_frustum(

@@ -23,6 +23,7 @@ from pathlib import Path
 import viser
 
 from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, course_set_loader, synthetic_dataset
+from app.icon_cache import use_one_icon_zip
 from app.panels.data import DataPanel
 from app.panels.metrics import MetricsPanel
 from app.panels.optimizer import OptimizerPanel
@@ -34,6 +35,10 @@ from app.state import AppState
 from app.upload_limit import limit_uploads
 
 log = logging.getLogger("imu_panorama.app")
+
+#: Seconds after the first tab connected (its 3D canvas is up) before the JAX warm-up starts,
+#: and the longest wait when no tab connects (then the warm-up starts anyway).
+FIRST_PAGE_SECONDS, NO_TAB_SECONDS = 2.0, 8.0
 
 #: Minimum seconds between two redraws of a topic.
 THROTTLE: dict[str, float] = {
@@ -68,6 +73,7 @@ class ImuPanoramaApp:
     def __init__(self, state: AppState, host: str = "127.0.0.1", port: int = 8080,
                  verbose: bool = False) -> None:
         self.state = state
+        use_one_icon_zip()  # the ~10 button icons: one zip read, not one per icon
         self.server = viser.ViserServer(host=host, port=port, label="imu-panorama",
                                         verbose=verbose)
         self.server.gui.configure_theme(control_width="large", dark_mode=False,
@@ -213,10 +219,26 @@ def create_app(
                      panorama_width=panorama_width)
     app = ImuPanoramaApp(state, host=host, port=port, verbose=verbose)
     if background:
+        _defer_warm_up_until_the_first_page(app)
         threading.Thread(target=_start_state, args=(app,), name="load", daemon=True).start()
     else:
         state.start()
     return app
+
+
+def _defer_warm_up_until_the_first_page(app: ImuPanoramaApp) -> None:
+    """Hold the heavy background work (JAX import + compile, synthetic camera) until the first
+    tab shows the page: on 2 cores they would otherwise slow its first paint by seconds."""
+    served = app.state.page_served
+    served.clear()
+
+    def release_later(seconds: float) -> None:
+        timer = threading.Timer(seconds, served.set)
+        timer.daemon = True
+        timer.start()
+
+    app.server.on_client_connect(lambda _client: release_later(FIRST_PAGE_SECONDS))
+    release_later(NO_TAB_SECONDS)
 
 
 def _start_state(app: ImuPanoramaApp) -> None:

@@ -81,6 +81,11 @@ class AppState:
         self.projection = PROJECTIONS[0]
         self.follow_timeline = True
         self.pace: float | None = DEFAULT_PACE  # optimizer iterations per second (None: max)
+        #: Set once the first page is shown (the server clears it at start and sets it after
+        #: the first tab connected); the JAX warm-up and the synthetic camera wait for it so
+        #: they do not compete with the first page for the CPU and the GIL. Set by default.
+        self.page_served = threading.Event()
+        self.page_served.set()
         self._last_opt_version = -1
         self._stitched_version = -1
         self._metrics_cache: tuple[int, dict[str, Any]] | None = None
@@ -122,8 +127,9 @@ class AppState:
         return loaded
 
     def _load_camera(self, ds: Dataset, loader: Callable[[], Camera | None]) -> None:
-        # Let the JIT warm-up have the CPU first (2 cores): the optimizer is what makes the
-        # page usable, the camera only fills the panorama.
+        # Let the first page and then the JIT warm-up have the CPU first (2 cores): the
+        # optimizer is what makes the page usable, the camera only fills the panorama.
+        self.page_served.wait(30.0)
         end = time.monotonic() + 30.0
         while time.monotonic() < end and self.dataset is ds:
             opt = self.optimizer
@@ -173,7 +179,7 @@ class AppState:
             self._metrics_cache = None
             self.optimizer = OptimizerWorker(ds.samples, ds.q0, on_update=self._on_optimizer,
                                              pace=self.pace)
-            self.optimizer.warm_up()
+            self._after_page_served(self.optimizer.warm_up)
             self.stitcher = None
             if ds.camera is not None and len(ds.camera) > 0:
                 self.stitcher = StitchWorker(ds.camera, on_update=self._on_stitch,
@@ -186,6 +192,18 @@ class AppState:
             if w is not None:
                 w.close()
         self._notify({"dataset", "time", "estimate", "cost", "panorama", "status"})
+
+    def _after_page_served(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` now, or in a thread once :attr:`page_served` is set."""
+        if self.page_served.is_set():
+            fn()
+            return
+
+        def wait_then_call() -> None:
+            self.page_served.wait()
+            fn()
+
+        threading.Thread(target=wait_then_call, name="after-first-page", daemon=True).start()
 
     def upload(self, kind: str, filename: str, content: bytes) -> Dataset:
         """Handle an uploaded IMU / VICON / camera file.
