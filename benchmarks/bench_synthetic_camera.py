@@ -6,7 +6,9 @@ effects, the historical frames, bit-identical) and with ``"webcam"`` (delay, mis
 motion blur, low-texture windows), alternating ``--repeat`` times in the same run so the ratio
 is measured under the same machine load; also the IMU-only rig (``with_camera=False``). Prints
 the motion-blur sub-render counts per frame, the blur length in pixels and the FAST corner
-counts inside / outside the low-texture windows.
+counts and ORB keypoints inside / outside the low-texture windows
+(FAST at threshold 10 also fires on the dark stretches' noise; ORB's threshold-20 FAST
+ranked by Harris does not).
 
     PYTHONPATH=. python benchmarks/bench_synthetic_camera.py [--seeds 0 1] [--repeat 2]
 """
@@ -38,6 +40,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"load average: {os.getloadavg()[0]:.2f}")
     fast = cv2.FastFeatureDetector_create()
+    orb = cv2.ORB_create(nfeatures=1000)
     f_px = max(PinholeCamera().fx, PinholeCamera().fy)
     for seed in args.seeds:
         t_imu = min(_time(lambda s=seed: make_rig(s, with_camera=False, camera_preset="webcam"))[0]
@@ -66,15 +69,18 @@ def main() -> None:
               f"{np.percentile(blur_px, 90):.1f}, max {blur_px.max():.1f}; sub-renders/frame: "
               f"mean {n.mean():.2f}, max {n.max()}")
         t = rig.camera.ts - rig.raw_imu.ts[0]
-        corners = np.array([len(fast.detect(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)))
-                            for f in rig.camera.frames])
+        gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in rig.camera.frames]
+        corners = np.array([len(fast.detect(g)) for g in gray])
+        orbs = np.array([len(orb.detect(g, None)) for g in gray])
         inside = np.zeros(k, bool)
         for a, b, kind, strength in eff.low_texture:
             m = (t > a) & (t < b)
             inside |= m
             print(f"  low texture {kind} {a:.1f}-{b:.1f} s (strength {strength:.2f}): "
-                  f"{int(m.sum())} frames, FAST corners median {np.median(corners[m]):.0f}")
-        print(f"  FAST corners elsewhere: median {np.median(corners[~inside]):.0f}")
+                  f"{int(m.sum())} frames, median FAST corners {np.median(corners[m]):.0f}, "
+                  f"ORB keypoints {np.median(orbs[m]):.0f}")
+        print(f"  elsewhere: median FAST corners {np.median(corners[~inside]):.0f}, "
+              f"ORB keypoints {np.median(orbs[~inside]):.0f}")
 
 
 if __name__ == "__main__":

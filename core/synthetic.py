@@ -280,7 +280,9 @@ def _make_motion(
 LOW_TEXTURE_RAMP_S = 0.25
 #: A dark stretch also smears detail by this much (Gaussian std, px, at the peak), as a
 #: webcam's longer exposure and noise reduction do in low light.
-DARK_SMEAR_PX = 2.0
+DARK_SMEAR_PX = 2.5
+#: ... and multiplies the pixel noise by this (the sensor gain goes up in low light).
+DARK_NOISE = 2.0
 
 
 @dataclass(frozen=True)
@@ -299,9 +301,10 @@ class CameraEffects:
             ``[t_mid - exposure_s / 2, t_mid + exposure_s / 2]`` (0 = no motion blur).
         low_texture: windows ``(start_s, end_s, kind, strength)`` in camera-stamp seconds
             relative to the first IMU sample; ``kind`` ``"defocus"`` (Gaussian blur of
-            ``strength`` px std and contrast halved at the peak: a defocused view of a near
-            plain wall) or ``"dark"`` (exposure gain ``strength`` at the peak, detail smeared
-            by :data:`DARK_SMEAR_PX`). Each ramps in and out over :data:`LOW_TEXTURE_RAMP_S`.
+            ``strength`` px std at the peak: the camera too close to a surface to focus) or
+            ``"dark"`` (exposure gain ``strength`` at the peak, detail smeared by
+            :data:`DARK_SMEAR_PX`, noise times :data:`DARK_NOISE`). Each ramps in and out over
+            :data:`LOW_TEXTURE_RAMP_S`.
     """
 
     preset: str = "ideal"
@@ -324,21 +327,21 @@ class CameraEffects:
 
     def levels(self, t: np.ndarray) -> dict[str, np.ndarray]:
         """Per-frame low-texture effects at camera-stamp times ``t`` (s, relative to the first
-        IMU sample): ``defocus_px`` (Gaussian std, px), ``contrast`` (1 = unchanged) and
-        ``gain`` (exposure factor), each ``(K,)``."""
+        IMU sample): ``defocus_px`` (Gaussian std, px), ``gain`` (exposure factor) and
+        ``noise_scale`` (factor on the pixel noise), each ``(K,)``."""
         t = np.asarray(t, dtype=np.float64)
-        out = {"defocus_px": np.zeros(t.shape), "contrast": np.ones(t.shape),
-               "gain": np.ones(t.shape)}
+        out = {"defocus_px": np.zeros(t.shape), "gain": np.ones(t.shape),
+               "noise_scale": np.ones(t.shape)}
         for a, b, kind, strength in self.low_texture:
             ramp = max(min(LOW_TEXTURE_RAMP_S, 0.5 * (b - a)), 1e-6)
             x = np.clip(np.minimum(t - a, b - t) / ramp, 0.0, 1.0)
             lvl = 0.5 - 0.5 * np.cos(math.pi * x)
             if kind == "defocus":
                 out["defocus_px"] = np.maximum(out["defocus_px"], strength * lvl)
-                out["contrast"] = np.minimum(out["contrast"], 1.0 - 0.5 * lvl)
             elif kind == "dark":
                 out["gain"] = np.minimum(out["gain"], 1.0 - (1.0 - strength) * lvl)
                 out["defocus_px"] = np.maximum(out["defocus_px"], DARK_SMEAR_PX * lvl)
+                out["noise_scale"] = np.maximum(out["noise_scale"], 1.0 + (DARK_NOISE - 1) * lvl)
             else:
                 raise DataError("synthetic", f"unknown low-texture kind {kind!r}")
         return out
@@ -388,7 +391,8 @@ def camera_effects(
     ``"webcam"``: delay U(20, 60) ms, misalignment U(1, 2) deg about a uniformly random axis,
     exposure U(20, 40) ms, two low-texture windows of 1.2-2 s inside ``span_s`` (s, camera
     stamps relative to the first IMU sample): one defocused (blur 6-9 px) in one half of the
-    span, one dark (gain 0.1-0.16) in the other. ``"ideal"``: none of these. The draws use a
+    span, one dark (gain 0.5-0.6, noise x2, 2.5 px smear) in
+    the other. ``"ideal"``: none of these. The draws use a
     stream of their own, so the IMU, VICON and the frame times do not depend on them, and
     every draw is made whatever is overridden (overriding one effect keeps the others).
     """
@@ -409,7 +413,7 @@ def camera_effects(
         lo = a0 + i * half + 0.25
         hi = max(lo, a0 + (i + 1) * half - 0.25 - length)
         start = float(g.uniform(lo, hi))
-        strength = float(g.uniform(6.0, 9.0)) if kind == "defocus" else float(g.uniform(0.1, 0.16))
+        strength = float(g.uniform(6.0, 9.0)) if kind == "defocus" else float(g.uniform(0.5, 0.6))
         if half > length + 0.5:
             windows.append((start, start + length, kind, strength))
     windows.sort()
@@ -781,7 +785,7 @@ def make_rig(
             exposure_R=sub,
             gain=lv["gain"] if effects.low_texture else None,
             defocus_px=lv["defocus_px"] if effects.low_texture else None,
-            contrast=lv["contrast"] if effects.low_texture else None,
+            noise_scale=lv["noise_scale"] if effects.low_texture else None,
         )
         camera = Camera(source=f"synthetic(seed={seed})/cam", ts=t0 + tc, frames=view)
 

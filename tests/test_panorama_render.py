@@ -62,6 +62,10 @@ def test_defocus_contrast_and_gain(world):
     dark = render_camera_frames(world, R, noise_std=0, exposure_jitter=0,
                                 gain=np.array([0.25]))[0].astype(float)
     assert abs(dark.mean() - 0.25 * base.mean()) < 0.6
+    flat_world = np.full_like(world, 100)
+    noisy = [render_camera_frames(flat_world, R, rng=3, exposure_jitter=0, noise_std=2.0,
+                                  noise_scale=np.array([s]))[0].astype(float) for s in (1, 3)]
+    assert abs(noisy[0].std() - 2.0) < 0.1 and abs(noisy[1].std() - 6.0) < 0.3
 
 
 def test_bad_effect_arguments(world):
@@ -76,3 +80,5 @@ def test_bad_effect_arguments(world):
         render_camera_frames(world, R, defocus_px=np.array([1.0, np.nan]))
     with pytest.raises(DataError):
         render_camera_frames(world, R, contrast=np.ones(3))
+    with pytest.raises(DataError):
+        render_camera_frames(world, R, noise_scale=np.array([1.0, -2.0]))

@@ -298,26 +298,29 @@ def test_motion_blur_during_rotation_only():
 def test_low_texture_stretches_have_few_corners():
     import cv2
 
-    rig = make_rig(4, duration_s=14.0, static_s=2.0, camera_rate_hz=3.0, camera_start_s=2.5,
+    rig = make_rig(0, duration_s=14.0, static_s=2.0, camera_rate_hz=3.0, camera_start_s=2.5,
                    camera_preset="ideal", low_texture=True)
     windows = rig.camera_effects.low_texture
     assert sorted(w[2] for w in windows) == ["dark", "defocus"]
-    assert make_rig(4, duration_s=14.0, with_camera=False,
+    assert make_rig(0, duration_s=14.0, with_camera=False,
                     camera_preset="ideal").camera_effects.low_texture == ()
     t = rig.camera.ts - rig.raw_imu.ts[0]
-    fast = cv2.FastFeatureDetector_create()
-    corners = np.array([len(fast.detect(cv2.cvtColor(f, cv2.COLOR_RGB2GRAY)))
-                        for f in rig.camera.frames])
+    orb = cv2.ORB_create(nfeatures=1000)  # FAST corners (threshold 20) ranked by Harris
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in rig.camera.frames]
+    corners = np.array([len(orb.detect(g, None)) for g in gray])
     inside = np.zeros(t.shape, bool)
     for a, b, kind, _ in windows:
         deep = (t > a + 0.3) & (t < b - 0.3)  # past the ramps
         assert deep.sum() >= 2, (kind, a, b)
-        assert corners[deep].max() < 0.25 * np.median(corners[(t < a - 1) | (t > b + 1)]), kind
+        normal = np.median(corners[(t < a - 1) | (t > b + 1)])
+        assert corners[deep].max() < 0.15 * normal, (kind, corners[deep], normal)
         inside |= (t > a) & (t < b)
-    assert np.median(corners[~inside]) > 80
+    assert np.median(corners[~inside]) > 100
     lv = rig.camera_effects.levels(t)
-    assert lv["gain"].min() < 0.25 and lv["defocus_px"].max() > 5.0
-    assert np.all(lv["gain"][~inside] == 1.0) and np.all(lv["defocus_px"][~inside] == 0.0)
+    assert lv["gain"].min() < 0.65 and lv["defocus_px"].max() > 5.0
+    assert lv["noise_scale"].max() > 1.5
+    for key, neutral in (("gain", 1), ("defocus_px", 0), ("noise_scale", 1)):
+        assert np.all(lv[key][~inside] == neutral), key
 
 
 def test_camera_presets(rig):

@@ -123,6 +123,7 @@ def render_camera_frames(
     gain: np.ndarray | None = None,
     defocus_px: np.ndarray | None = None,
     contrast: np.ndarray | None = None,
+    noise_scale: np.ndarray | None = None,
 ) -> np.ndarray:
     """Render camera frames ``(K, h, w, 3)`` uint8 through the camera model.
 
@@ -150,6 +151,8 @@ def render_camera_frames(
         gain: optional (K,) extra exposure factors (e.g. < 1 for a dark stretch).
         defocus_px: optional (K,) Gaussian blur std in pixels (0 or < 0.3 = none).
         contrast: optional (K,) contrast factors: ``mean + c (frame - mean)`` (1 = none).
+        noise_scale: optional (K,) factors on ``noise_std`` (e.g. > 1 for a dim stretch where
+            the webcam raises its sensor gain).
     """
     R = np.asarray(R, dtype=np.float64)
     if R.ndim != 3 or R.shape[1:] != (3, 3):
@@ -163,7 +166,8 @@ def render_camera_frames(
             if e.ndim != 3 or e.shape[1:] != (3, 3) or e.shape[0] < 1:
                 raise DataError("exposure_R", f"expected (S, 3, 3) with S >= 1, got {e.shape}")
     per_frame = {}
-    for name, arr in (("gain", gain), ("defocus_px", defocus_px), ("contrast", contrast)):
+    for name, arr in (("gain", gain), ("defocus_px", defocus_px), ("contrast", contrast),
+                      ("noise_scale", noise_scale)):
         if arr is not None:
             a = np.asarray(arr, dtype=np.float64).reshape(-1)
             if a.shape != (k,) or not np.all(np.isfinite(a)) or np.any(a < 0):
@@ -194,6 +198,7 @@ def render_camera_frames(
     g_extra = per_frame.get("gain")
     sigmas = per_frame.get("defocus_px")
     contr = per_frame.get("contrast")
+    nscale = per_frame.get("noise_scale")
     bar = None
     if progress:
         from tqdm import tqdm
@@ -210,6 +215,7 @@ def render_camera_frames(
             blurred = subs is not None and subs.shape[0] > 1
             sigma = 0.0 if sigmas is None else float(sigmas[i])
             c = 1.0 if contr is None else float(contr[i])
+            ns = 1.0 if nscale is None else float(nscale[i])
             if blurred:
                 fbuf.fill(0.0)
                 for Rs in subs:
@@ -218,7 +224,7 @@ def render_camera_frames(
                 fbuf *= np.float32(1.0 / subs.shape[0])
             else:
                 rend.view(R[i] if subs is None else subs[0], dst=dst)
-            if blurred or sigma >= 0.3 or c != 1.0:
+            if blurred or sigma >= 0.3 or c != 1.0 or ns != 1.0:
                 if not blurred:
                     fbuf[...] = dst
                 if sigma >= 0.3:
@@ -232,7 +238,11 @@ def render_camera_frames(
                 fbuf *= np.float32(g)
                 if pool is not None:
                     off = int(gen.integers(0, 3 * size))
-                    fbuf += pool[off:off + size].reshape(shape[1:])
+                    noise = pool[off:off + size].reshape(shape[1:])
+                    if ns == 1.0:
+                        fbuf += noise
+                    else:
+                        fbuf += noise * np.float32(ns)
                 fbuf += 0.5
                 np.clip(fbuf, 0.0, 255.0, out=fbuf)
                 dst[...] = fbuf
