@@ -392,7 +392,8 @@ def camera_effects(
     exposure U(20, 40) ms, two low-texture windows of 1.2-2 s inside ``span_s`` (s, camera
     stamps relative to the first IMU sample): one defocused (blur 6-9 px) in one half of the
     span, one dark (gain 0.5-0.6, noise x2, 2.5 px smear) in
-    the other. ``"ideal"``: none of these. The draws use a
+    the other (a window that does not fit in its half, on spans shorter than ~4.5 s, is left
+    out). ``"ideal"``: none of these. The draws use a
     stream of their own, so the IMU, VICON and the frame times do not depend on them, and
     every draw is made whatever is overridden (overriding one effect keeps the others).
     """
