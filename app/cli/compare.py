@@ -78,6 +78,9 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    help="VICON clock minus IMU clock in seconds, or 'auto': estimated for "
                         "each estimate from its angular rates against VICON's (a time shift "
                         "only)")
+    p.add_argument("--no-camera", action="store_true",
+                   help="no camera-aided rows (by default a set with a camera file, camN.p, "
+                   "also gets a 'smoother + camera' row)")
     p.add_argument("--out", type=Path, help="write the markdown tables here")
     p.add_argument("--json", type=Path, help="write the results as JSON here")
     p.add_argument("--plot", type=Path, help="write a PNG bar chart of the means here")
@@ -101,6 +104,7 @@ class LoadedSet:
     vicon: Any = None
     broad: Any = None
     source: str = ""
+    camera_path: Path | None = None  # the set's camera file: adds a camera-aided row
 
 
 def _load_sets(data_dir: Path, calib_path: Path | None, only: list[str] | None
@@ -125,7 +129,7 @@ def _load_sets(data_dir: Path, calib_path: Path | None, only: list[str] | None
         samples, _ = calibrate(load_imu(cs.imu), calib or default_calibration())
         vicon = load_vicon(cs.vicon) if cs.vicon is not None else None
         out.append(LoadedSet(cs.name, "vicon" if vicon is not None else "none", samples,
-                             vicon=vicon, source=str(cs.imu)))
+                             vicon=vicon, source=str(cs.imu), camera_path=cs.cam))
     return out
 
 
@@ -188,6 +192,7 @@ class Row:
     method: str
     metrics: dict[str, float] = field(default_factory=dict)
     error: str | None = None
+    camera_refinement: dict[str, Any] | None = None  # camera-aided rows only
 
 
 def _resolve_methods(requested: list[str] | None) -> tuple[list[str], list[str]]:
@@ -217,7 +222,9 @@ def _resolve_methods(requested: list[str] | None) -> tuple[list[str], list[str]]
     return methods, notes
 
 
-def _run_one(ls: LoadedSet, method: str, quiet: bool, clock_offset: str = "auto") -> Row:
+def _run_one(ls: LoadedSet, method: str, quiet: bool, clock_offset: str = "auto"
+             ) -> tuple[Row, Any]:
+    """One estimator on one set: (its row, its EstimateResult)."""
     from tqdm import tqdm
 
     from core.estimators import ESTIMATORS, estimate
@@ -242,6 +249,10 @@ def _run_one(ls: LoadedSet, method: str, quiet: bool, clock_offset: str = "auto"
         bar.n = bar.total
         bar.close()
     seconds = time.perf_counter() - t
+    return _row(ls, method, res, seconds, clock_offset), res
+
+
+def _row(ls: LoadedSet, method: str, res: Any, seconds: float, clock_offset: str) -> Row:
     row = Row(source="", kind=ls.kind, set=ls.name, method=method)
     if ls.kind == "vicon":
         offset = _clock_offset(res.ts, res.quat, ls.vicon, clock_offset)
@@ -253,16 +264,45 @@ def _run_one(ls: LoadedSet, method: str, quiet: bool, clock_offset: str = "auto"
     return row
 
 
+def _run_camera(ls: LoadedSet, base: Any, quiet: bool, clock_offset: str) -> Row:
+    """The camera-aided row ("smoother + camera", :func:`core.vision.camera_aided_estimate`)
+    of a set with a camera; ``base`` is its smoother result when already computed. Its time
+    covers the smoother and the refinement."""
+    from core.initial import initial_orientation
+    from core.io import load_camera
+    from core.vision import CAMERA_METHOD, camera_aided_estimate
+
+    assert ls.camera_path is not None
+    camera = load_camera(ls.camera_path)
+    if not quiet:
+        print(f"{ls.name}: {CAMERA_METHOD} ({len(camera.ts)} frames)", file=sys.stderr)
+    t = time.perf_counter()
+    cae = camera_aided_estimate(ls.samples, camera, q0=initial_orientation(ls.samples),
+                                imu_only=base)
+    seconds = time.perf_counter() - t + (base.seconds if base is not None else 0.0)
+    row = _row(ls, CAMERA_METHOD, cae.result, seconds, clock_offset)
+    row.camera_refinement = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+                             for k, v in cae.refinement.report().items()}
+    return row
+
+
 def compare(data_dirs: list[Path], methods: list[str] | None = None, *,
             sets: list[str] | None = None, calib: Path | None = None,
-            clock_offset: str = "auto", quiet: bool = False) -> tuple[list[Row], list[str]]:
-    """Run ``methods`` on every set of every folder; returns (rows, notes)."""
+            clock_offset: str = "auto", quiet: bool = False, camera: bool = True
+            ) -> tuple[list[Row], list[str]]:
+    """Run ``methods`` on every set of every folder; returns (rows, notes). With ``camera``,
+    sets that have a camera file also get a "smoother + camera" row."""
     run_methods, notes = _resolve_methods(methods)
     rows: list[Row] = []
     for d in data_dirs:
         for ls in _load_sets(Path(d), calib, sets):
+            results = {}
             for m in run_methods:
-                row = _run_one(ls, m, quiet, clock_offset)
+                row, results[m] = _run_one(ls, m, quiet, clock_offset)
+                row.source = str(d)
+                rows.append(row)
+            if camera and ls.camera_path is not None:
+                row = _run_camera(ls, results.get("smoother"), quiet, clock_offset)
                 row.source = str(d)
                 rows.append(row)
     if not rows:
@@ -345,7 +385,9 @@ def to_json(rows: list[Row], notes: list[str]) -> str:
         "notes": [YAW_NOTE, HEADING_NOTE, *notes],
         "units": "degrees; seconds for 'seconds'",
         "rows": [{"source": r.source, "kind": r.kind, "set": r.set, "method": r.method,
-                  "metrics": r.metrics} for r in rows],
+                  "metrics": r.metrics}
+                 | ({"camera_refinement": r.camera_refinement} if r.camera_refinement else {})
+                 for r in rows],
         "means": [{"source": s, "kind": k, "method": m, "metrics": v}
                   for (s, k), per in means(rows).items() for m, v in per.items()],
     }
@@ -418,7 +460,8 @@ def run(args: argparse.Namespace) -> int:
         if not Path(d).is_dir():
             raise DataError(d, "not a directory")
     rows, notes = compare(list(args.data), args.methods, sets=args.sets, calib=args.calib,
-                          clock_offset=args.clock_offset, quiet=args.quiet)
+                          clock_offset=args.clock_offset, quiet=args.quiet,
+                          camera=not args.no_camera)
     md = markdown(rows, notes)
     if args.out is not None:
         atomic_write_bytes(args.out, md.encode(), force=args.force)

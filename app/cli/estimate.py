@@ -18,6 +18,12 @@ from typing import Any
 
 import numpy as np
 
+from app.cli.camera_args import (
+    StageProgress,
+    add_camera_model_args,
+    camera_model_from_args,
+    check_camera_model_args,
+)
 from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
 
@@ -43,6 +49,13 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                      help="use the embedded synthetic rig (with its VICON) instead of a file")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig")
     p.add_argument("--vicon", type=Path, help="VICON file to score against")
+    p.add_argument("--cam", type=Path,
+                   help="camera file (course .p / .npz: cam, ts) of the same recording: the "
+                   "frames refine the estimate (time offset, camera rotation, yaw drift); the "
+                   "report gets a camera_refinement block")
+    p.add_argument("--with-camera", action="store_true",
+                   help="with --synthetic: render the rig's camera and refine with it")
+    add_camera_model_args(p)
     p.add_argument("--method", default="smoother", choices=sorted(ESTIMATORS),
                    help="estimator (default: smoother, the project's most accurate; pgd is the "
                    "seed's cost with equal weights, solved by projected gradient descent); "
@@ -80,6 +93,7 @@ class Inputs:
     broad: Any = None  # BroadTrial | None
     calibration: dict[str, Any] = field(default_factory=dict)
     saturation_spans: list[tuple[float, float]] = field(default_factory=list)
+    camera: Any = None  # Camera | None: frames that refine the estimate
 
 
 def _outputs(args: argparse.Namespace) -> list[Path]:
@@ -106,6 +120,18 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 
 def _load(args: argparse.Namespace) -> Inputs:
+    """The IMU samples, the reference (VICON or BROAD) and the camera, if any."""
+    inp = _load_imu(args)
+    if args.cam is not None:
+        from core.io import load_camera
+
+        if not args.cam.exists():
+            raise DataError(args.cam, "no such file")
+        inp.camera = load_camera(args.cam)
+    return inp
+
+
+def _load_imu(args: argparse.Namespace) -> Inputs:
     from core.calibration import Calibration, calibrate, default_calibration
     from core.io import is_broad, load_broad, load_imu, load_vicon
     from core.plots import saturation_spans
@@ -118,12 +144,14 @@ def _load(args: argparse.Namespace) -> Inputs:
     if args.synthetic:
         from core.synthetic import make_rig
 
-        rig = make_rig(seed=args.seed, with_camera=False)
+        rig = make_rig(seed=args.seed, with_camera=args.with_camera,
+                       progress=args.with_camera and not args.quiet)
         samples, rep = calibrate(rig.raw_imu, calib if calib is not None else rig.calibration)
         vicon = rig.vicon if args.vicon is None else load_vicon(args.vicon)
         return Inputs(f"synthetic rig (seed {args.seed})", samples, vicon=vicon,
                       calibration=_calibration_summary(rep),
-                      saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated))
+                      saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated),
+                      camera=rig.camera)
     path = args.imu
     if not path.exists():
         raise DataError(path, "no such file")
@@ -138,6 +166,20 @@ def _load(args: argparse.Namespace) -> Inputs:
     vicon = load_vicon(args.vicon) if args.vicon is not None else None
     return Inputs(str(path), samples, vicon=vicon, calibration=_calibration_summary(rep),
                   saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated))
+
+
+def _refine(args: argparse.Namespace, inp: Inputs, q0: np.ndarray, res: Any) -> tuple[Any, Any]:
+    """The camera-aided estimate on top of ``res`` (core.vision); (result, refinement)."""
+    from core.vision import camera_aided_estimate
+
+    model = camera_model_from_args(args, inp.camera.frames.shape)
+    bar = StageProgress(not args.quiet)
+    try:
+        cae = camera_aided_estimate(inp.samples, inp.camera, q0=q0, imu_only=res,
+                                    camera_model=model, stage_progress=bar)
+    finally:
+        bar.close()
+    return cae.result, cae.refinement
 
 
 def _calibration_summary(rep: Any) -> dict[str, Any]:
@@ -217,6 +259,11 @@ def run(args: argparse.Namespace) -> int:
     if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
         raise DataError("--tol", f"must be >= 0, got {args.tol}")
     fixed_offset = _parse_clock_offset(args.clock_offset)
+    check_camera_model_args(args)
+    if args.with_camera and not args.synthetic:
+        raise DataError("--with-camera", "applies to --synthetic only; give --cam FILE")
+    if args.with_camera and args.cam is not None:
+        raise DataError("--with-camera", "the synthetic rig renders its own camera; drop --cam")
     _check_outputs(args)
 
     inp = _load(args)
@@ -228,7 +275,10 @@ def run(args: argparse.Namespace) -> int:
                        learning_rate=args.learning_rate, tol=args.tol, progress=bar)
     finally:
         bar.close()
-    integ = res if args.method == "integrate" else estimate(samples, "integrate", q0=q0)
+    imu_only, refinement = res, None
+    if inp.camera is not None:
+        res, refinement = _refine(args, inp, q0, res)
+    integ = imu_only if args.method == "integrate" else estimate(samples, "integrate", q0=q0)
 
     report: dict[str, Any] = {
         "input": inp.source,
@@ -268,6 +318,12 @@ def run(args: argparse.Namespace) -> int:
             clock_offset_applied_s=offset,
             integration_vs_vicon=integ_metrics.to_dict(),
         )
+        if refinement is not None:
+            report["imu_only_vs_vicon"] = ev.evaluate_vicon(
+                imu_only.ts, imu_only.quat, inp.vicon, clock_offset=offset).to_dict()
+    if refinement is not None:
+        report["camera"] = inp.camera.source
+        report["camera_refinement"] = refinement.report()
 
     broad = None
     if inp.broad is not None:
@@ -357,6 +413,19 @@ def _summary(report: dict[str, Any], inp: Inputs, vic: Any, integ: Any, broad: A
                      f"heading {broad['heading_rmse_deg']:.2f}, total "
                      f"{broad['total_rmse_deg']:.2f} ({broad['n_scored']} movement samples)")
         lines.append(f"  note: {HEADING_NOTE}")
+    cr = report.get("camera_refinement")
+    if cr is not None:
+        lines.append(
+            f"camera refinement: {'accepted' if cr['accepted'] else 'not applied'} "
+            f"({cr['reason']}); {cr['frames_used']} frames used, {cr['frames_skipped']} "
+            f"skipped, {cr['pairs']} pairs ({cr['loop_closures']} loop closures), time offset "
+            f"{cr['time_offset_ms']:+.1f} ms, camera rotation {cr['camera_rotation_deg']:.2f} "
+            f"deg, {cr['refine_seconds']:.1f} s")
+        imu = report.get("imu_only_vs_vicon")
+        if imu is not None:
+            m = imu["mae_deg"]
+            lines.append(f"{'IMU-only MAE':<16}{m['roll']:8.2f}{m['pitch']:8.2f}{m['yaw']:8.2f}"
+                         f"{imu['geodesic_mean_deg']:10.2f}")
     lines.append(f"gravity consistency: mean {grav.mean_deg:.2f} deg, p95 {grav.p95_deg:.2f} deg "
                  f"over {grav.n_used} low-motion samples; smoothness: max jump "
                  f"{smooth.max_jump_deg:.2f} deg, {smooth.n_accel_outliers} angular-acceleration "

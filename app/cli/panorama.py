@@ -12,13 +12,31 @@ import argparse
 import json
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from app.cli.camera_args import (
+    StageProgress,
+    add_camera_model_args,
+    camera_model_from_args,
+    check_camera_model_args,
+)
 from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
+
+
+@dataclass
+class _Source:
+    """Where the frames' orientations come from."""
+
+    camera: Any  # core.data.Camera
+    traj: Any  # core.data.Trajectory, wxyz body -> world
+    description: str
+    samples: Any = None  # ImuSamples when the trajectory was estimated here (refinable)
+    estimate: Any = None  # its EstimateResult
 
 
 def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentParser:
@@ -49,7 +67,9 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    help="estimator tolerance, 0 = all iterations (default: the method's own)")
     p.add_argument("--calib", type=Path, help="calibration JSON for --imu (default: shipped)")
     p.add_argument("--time-offset", type=float, default=0.0,
-                   help="trajectory clock minus camera clock, seconds")
+                   help="trajectory clock minus camera clock, seconds (used as given for "
+                   "VICON / trajectory sources and with --no-refine; the camera refinement "
+                   "estimates its own)")
     p.add_argument("--out", type=Path, required=True, help="output PNG")
     p.add_argument("--projection", choices=("spherical", "cylindrical"), default="spherical",
                    help="panorama projection (spherical = equirectangular)")
@@ -64,10 +84,11 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    help="match each frame's exposure (gain) to the panorama over the overlap; "
                    "output at the frames' mean exposure (with --blend mean: clipped pixels "
                    "yield to unclipped views; best quality, ~3x slower)")
-    p.add_argument("--camera-model", choices=("pinhole", "angular"), default="pinhole",
-                   help="frame camera model (angular: the seed's linear pixel -> angle model)")
-    p.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view, deg")
-    p.add_argument("--vfov", type=float, default=45.0, help="vertical field of view, deg")
+    add_camera_model_args(p)
+    p.add_argument("--no-refine", action="store_true",
+                   help="with an IMU estimate (--imu, or --synthetic --use estimate): place the "
+                   "frames with the IMU-only estimate; by default the frames first refine it "
+                   "(time offset, camera rotation, yaw drift; core.vision)")
     p.add_argument("--no-overlap", action="store_true",
                    help="skip the overlap consistency score (overlap_error)")
     p.add_argument("--report", type=Path, help="write a JSON report")
@@ -99,25 +120,23 @@ def _check_numbers(args: argparse.Namespace) -> None:
         raise DataError("--height", f"must be 0 or in [8, 16384], got {args.height}")
     if not 1.0 <= args.max_lat <= 85.0:
         raise DataError("--max-lat", f"must be in [1, 85] degrees, got {args.max_lat}")
-    for name in ("hfov", "vfov"):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and 1.0 <= v <= 120.0):
-            raise DataError(f"--{name}", f"must be in [1, 120] degrees, got {v}")
+    check_camera_model_args(args)
     if not math.isfinite(args.time_offset):
         raise DataError("--time-offset", "must be finite")
 
 
-def _estimate(samples: Any, args: argparse.Namespace) -> tuple[Any, str]:
+def _estimate(cam: Any, samples: Any, args: argparse.Namespace, where: str) -> _Source:
     from core.data import Trajectory
     from core.estimators import estimate
 
     res = estimate(samples, args.method, iters=args.iters, learning_rate=args.learning_rate,
                    tol=args.tol)
-    return Trajectory(ts=res.ts, quat=res.quat), f"estimate ({args.method})"
+    return _Source(cam, Trajectory(ts=res.ts, quat=res.quat),
+                   f"estimate ({args.method}) of {where}", samples=samples, estimate=res)
 
 
-def _load(args: argparse.Namespace) -> tuple[Any, Any, str]:
-    """(camera data, trajectory, description of the orientation source)."""
+def _load(args: argparse.Namespace) -> _Source:
+    """The camera data and the orientation source."""
     from core import quaternion as Q
     from core.data import Trajectory
     from core.io import load_camera, load_trajectory, load_vicon
@@ -133,10 +152,11 @@ def _load(args: argparse.Namespace) -> tuple[Any, Any, str]:
             raise DataError(args.cam, "no such file")
         cam = load_camera(args.cam)
     if args.orientation is not None:
-        return cam, load_trajectory(args.orientation), f"trajectory {args.orientation}"
+        return _Source(cam, load_trajectory(args.orientation), f"trajectory {args.orientation}")
     if args.vicon is not None:
         v = load_vicon(args.vicon)
-        return cam, Trajectory(ts=v.ts, quat=Q.from_matrix(v.rots)), f"VICON {args.vicon}"
+        return _Source(cam, Trajectory(ts=v.ts, quat=Q.from_matrix(v.rots)),
+                       f"VICON {args.vicon}")
     if args.imu is not None:
         from core.calibration import Calibration, calibrate, default_calibration
         from core.io import load_imu
@@ -145,22 +165,37 @@ def _load(args: argparse.Namespace) -> tuple[Any, Any, str]:
             raise DataError(args.imu, "no such file")
         calib = Calibration.from_json(args.calib) if args.calib else default_calibration()
         samples, _ = calibrate(load_imu(args.imu), calib)
-        traj, desc = _estimate(samples, args)
-        return cam, traj, f"{desc} of {args.imu}"
+        return _estimate(cam, samples, args, str(args.imu))
     if rig is None:
         raise DataError("orientation", "give one of --imu, --vicon or --orientation "
                         "(or use --synthetic)")
     if args.use == "truth":
         # the camera's own truth (the webcam rig's frames are delayed and misaligned)
-        return cam, rig.camera_trajectory(), "synthetic truth"
+        return _Source(cam, rig.camera_trajectory(), "synthetic truth")
     if args.use == "vicon":
         v = rig.vicon
-        return cam, Trajectory(ts=v.ts, quat=Q.from_matrix(v.rots)), "synthetic VICON"
+        return _Source(cam, Trajectory(ts=v.ts, quat=Q.from_matrix(v.rots)), "synthetic VICON")
     from core.calibration import calibrate
 
     samples, _ = calibrate(rig.raw_imu, rig.calibration)
-    traj, desc = _estimate(samples, args)
-    return cam, traj, f"{desc} of the synthetic IMU"
+    return _estimate(cam, samples, args, "the synthetic IMU")
+
+
+def _refine(args: argparse.Namespace, src: _Source, camera: Any) -> tuple[Any, Any]:
+    """Refine the IMU estimate with the frames; (refinement, frame orientations). The
+    refinement's own time offset and camera rotation place the frames (``--time-offset`` is
+    the starting point only when given with ``--no-refine``)."""
+    from core.initial import initial_orientation
+    from core.vision import camera_aided_estimate
+
+    bar = StageProgress(not args.quiet)
+    try:
+        cae = camera_aided_estimate(src.samples, src.camera, q0=initial_orientation(src.samples),
+                                    imu_only=src.estimate, camera_model=camera,
+                                    stage_progress=bar)
+    finally:
+        bar.close()
+    return cae.refinement, cae.frame_orientations(src.camera.ts)
 
 
 def _jsonable(x: Any) -> Any:
@@ -188,18 +223,23 @@ def encode_png(rgba: np.ndarray) -> bytes:
 def run(args: argparse.Namespace) -> int:
     """Run the panorama subcommand; returns 0 (user errors are raised as ImuPanoramaError)."""
     from core.io import atomic_write_bytes
-    from core.panorama import Stitcher, make_camera, make_projection
+    from core.panorama import Stitcher, make_projection
     from core.panorama.consistency import overlap_error
     from core.panorama.pipeline import frame_orientations, stitch
 
     t_start = time.perf_counter()
     _check_numbers(args)
     _check_outputs(args)
-    cam_data, traj, source = _load(args)
-    h, w = cam_data.frames.shape[1:3]
-    camera = make_camera(args.camera_model, w, h, args.hfov, args.vfov)
+    src = _load(args)
+    cam_data, traj, source = src.camera, src.traj, src.description
+    camera = camera_model_from_args(args, cam_data.frames.shape)
     projection = make_projection(args.projection, args.width, args.height, args.max_lat)
-    ori = frame_orientations(cam_data.ts, traj.ts, traj.quat, time_offset=args.time_offset)
+    refinement = None
+    if src.samples is not None and not args.no_refine:
+        refinement, ori = _refine(args, src, camera)
+        source = f"{source} + camera"
+    else:
+        ori = frame_orientations(cam_data.ts, traj.ts, traj.quat, time_offset=args.time_offset)
     if ori.n_used == 0:
         raise DataError(cam_data.source, "no camera frame lies inside the trajectory's time "
                         f"range ({traj.ts[0]:.3f}-{traj.ts[-1]:.3f} s); check --time-offset")
@@ -217,8 +257,11 @@ def run(args: argparse.Namespace) -> int:
         "blend": args.blend,
         "exposure": args.exposure,
         "camera_model": args.camera_model,
+        "time_offset_s": args.time_offset if refinement is None else refinement.time_offset_s,
         "out": str(args.out),
     }
+    if refinement is not None:
+        report["camera_refinement"] = refinement.report()
     if not args.no_overlap:
         res = overlap_error(cam_data, ori, camera=camera)
         report.update(res.to_dict())

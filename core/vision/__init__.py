@@ -8,6 +8,12 @@ ground-truth-free acceptance (:mod:`.guard`); :func:`refine_with_camera` runs it
 """
 
 from .calib import CalibParams, CalibResult, estimate_calibration
+from .camera_estimate import (
+    BASE_METHOD,
+    CAMERA_METHOD,
+    CameraAidedEstimate,
+    camera_aided_estimate,
+)
 from .features import FeatureParams, FeatureSet, detect_features
 from .fusion import FusionParams
 from .guard import GuardParams, GuardVerdict, check_refinement
@@ -16,6 +22,7 @@ from .refine import REPORT_KEYS, CameraRefinement, RefineParams, refine_with_cam
 from .relative import MatchParams, PairRotation
 
 __all__ = [
+    "BASE_METHOD", "CAMERA_METHOD", "CameraAidedEstimate", "camera_aided_estimate",
     "REPORT_KEYS", "CalibParams", "CalibResult", "CameraRefinement", "FeatureParams",
     "FeatureSet", "FusionParams", "GuardParams", "GuardVerdict", "MatchParams", "PairParams",
     "PairRotation", "RefineParams", "check_refinement", "detect_features",
