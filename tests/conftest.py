@@ -10,6 +10,13 @@ import os
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline by default: the 2-core CI machines are shared and noisy, and a first
+# example that compiles or imports can take longer than hypothesis' 200 ms. Tests that use the
+# deadline to catch hangs set their own.
+settings.register_profile("imu-panorama", deadline=None)
+settings.load_profile("imu-panorama")
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -28,6 +28,7 @@ def same_rotation(p: np.ndarray, q: np.ndarray, atol: float = 1e-9) -> bool:
     return bool(np.all(np.abs(np.abs(np.sum(p * q, axis=-1)) - 1.0) < atol))
 
 
+@settings(deadline=None)  # a loaded 2-core CI machine can take > 200 ms for the first example
 @given(batch4)
 def test_exp_log_roundtrip_any_nonzero(q: np.ndarray) -> None:
     np.testing.assert_allclose(quat.exp(quat.log(q)), q, rtol=1e-9, atol=1e-9)

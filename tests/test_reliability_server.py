@@ -504,9 +504,12 @@ TAIL_SECONDS = 15.0
 
 
 def _check_snapshot(snap: Any, n: int) -> None:
-    """One consistent estimate: records 0..k in order, finite, the trajectory unit norm."""
+    """One consistent estimate: records from 0 in strictly increasing order (the history is
+    decimated past its cap), finite, the trajectory unit norm."""
     its = [r.iteration for r in snap.history]
-    assert its == list(range(len(its))), f"cost history out of order: {its[:5]}...{its[-5:]}"
+    assert not its or its[0] == 0, f"cost history does not start at 0: {its[:5]}"
+    assert all(b > a for a, b in zip(its, its[1:])), \
+        f"cost history out of order: {its[:5]}...{its[-5:]}"
     if snap.history:
         assert snap.iteration == its[-1]
         assert all(np.isfinite(r.total) for r in snap.history)
