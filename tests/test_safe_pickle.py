@@ -370,3 +370,81 @@ def test_size_limit_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     assert MAX_FILE_BYTES_ENV in str(err.value) and "positive integer" in str(err.value)
     monkeypatch.setenv(MAX_FILE_BYTES_ENV, "1_000_000")
     assert load_pickle(path).shape == (100,)
+
+
+# ----------------------------------------------------------------- large payloads, read late
+
+
+@pytest.mark.parametrize("protocol", range(pickle.HIGHEST_PROTOCOL + 1))
+def test_large_payloads_round_trip(tmp_path: Path, protocol: int) -> None:
+    """Arrays, bytes and text above the lazy threshold load exactly as plain pickle does."""
+    from core.safe_pickle import LAZY_PAYLOAD_BYTES
+
+    rng = np.random.default_rng(protocol)
+    n = LAZY_PAYLOAD_BYTES // 8 + 1000
+    big = rng.normal(size=(7, n))
+    cam = np.asfortranarray(rng.integers(0, 256, size=(40, 60, 3, 200), dtype=np.uint8))
+    blob = rng.integers(0, 256, LAZY_PAYLOAD_BYTES + 5, dtype=np.uint8).tobytes()
+    text = "x\u00e9\u20ac" * (LAZY_PAYLOAD_BYTES // 3)
+    obj = {"big": big, "again": big, "cam": cam, "blob": blob, "text": text,
+           "buf": bytearray(blob[:LAZY_PAYLOAD_BYTES + 1]), "small": np.arange(3)}
+    path = _write(tmp_path / "big.p", pickle.dumps(obj, protocol=protocol))
+    got = load_pickle(path)
+    want = pickle.loads(path.read_bytes())
+    assert set(got) == set(want)
+    for key in ("big", "cam", "small"):
+        assert got[key].dtype == want[key].dtype and np.array_equal(got[key], want[key]), key
+        assert got[key].flags.writeable
+    assert got["again"] is got["big"]  # shared references stay shared
+    assert got["blob"] == blob and type(got["blob"]) is bytes
+    assert got["text"] == text and got["buf"] == obj["buf"]
+
+
+@pytest.mark.parametrize("protocol", [2, 4, 5])
+def test_check_array_sees_key_and_shape_before_the_data(tmp_path: Path, protocol: int) -> None:
+    cam = np.zeros((120, 160, 3, 40), dtype=np.uint8)  # 2.3 MB: read lazily
+    ts = np.arange(40.0)[None, :]
+    path = _write(tmp_path / "c.p", pickle.dumps({"cam": cam, "ts": ts}, protocol=protocol))
+    seen: list[tuple[object, tuple[int, ...], str]] = []
+    load_pickle(path, check_array=lambda key, shape, dtype: seen.append((key, shape, dtype.str)))
+    assert ("cam", (120, 160, 3, 40), "|u1") in seen and ("ts", (1, 40), "<f8") in seen
+
+    def refuse(key: str | None, shape: tuple[int, ...], dtype: np.dtype) -> None:
+        if key == "cam":
+            raise SizeLimitError(str(path), f"{shape[3]} frames, above the limit of 10")
+
+    with pytest.raises(SizeLimitError) as err:
+        load_pickle(path, check_array=refuse)
+    assert _one_line_naming(err, path).endswith("40 frames, above the limit of 10")
+    bare = _write(tmp_path / "bare.p", pickle.dumps(cam, protocol=protocol))
+    seen.clear()
+    load_pickle(bare, check_array=lambda key, shape, dtype: seen.append((key, shape, dtype.str)))
+    assert seen == [(None, cam.shape, "|u1")]
+
+
+def test_large_payload_truncated_or_mismatched(tmp_path: Path) -> None:
+    a = np.arange(300_000, dtype=np.float64)  # 2.4 MB
+    full = pickle.dumps(a, protocol=4)
+    path = _write(tmp_path / "cut.p", full[: len(full) - 100_000])
+    with pytest.raises(DataError) as err:
+        load_pickle(path)
+    assert "truncated" in _one_line_naming(err, path)
+    # a shape that does not match the payload: refused before the payload is read
+    raw = pickle.dumps(np.zeros((2, 150_000)), protocol=4)
+    bad = raw.replace((150_000).to_bytes(4, "little"), (150_001).to_bytes(4, "little"), 1)
+    assert bad != raw
+    path = _write(tmp_path / "mismatch.p", bad)
+    with pytest.raises(DataError) as err:
+        load_pickle(path)
+    assert "needs 2400016" in _one_line_naming(err, path)
+
+
+def test_opcode_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import core.safe_pickle as sp
+
+    monkeypatch.setattr(sp, "MAX_OPCODES", 500)
+    path = _write(tmp_path / "many.p", pickle.dumps(list(range(1000)), protocol=0))
+    with pytest.raises(DataError) as err:
+        load_pickle(path)
+    assert "more than 500 pickle opcodes" in _one_line_naming(err, path)
+    assert load_pickle(_write(tmp_path / "few.p", pickle.dumps(list(range(10))))) == list(range(10))
