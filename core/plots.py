@@ -109,8 +109,13 @@ def plot_cost(
     terms: Mapping[str, Sequence[float]] | None = None,
     *,
     title: str = "",
+    iterations: Sequence[int] | None = None,
 ) -> Figure:
-    """Cost per iteration, log y: the total and each weighted term (``terms`` name -> values)."""
+    """Cost per iteration, log y: the total and each weighted term (``terms`` name -> values).
+
+    ``iterations``: the iteration of each entry (a decimated PGD history,
+    ``EstimateResult.info["cost_history_iterations"]``); default 0, 1, 2, ...
+    """
     fig, ax = plt.subplots(figsize=(7, 4.5), constrained_layout=True)
     c = np.asarray(cost_history, dtype=np.float64)
     ax.set_xlabel("iteration")
@@ -119,10 +124,13 @@ def plot_cost(
         ax.text(0.5, 0.5, "this method has no cost function", ha="center", va="center",
                 transform=ax.transAxes)
     else:
-        ax.semilogy(np.arange(c.shape[0]), c, "-", lw=1.5, label="total")
+        x = (np.asarray(iterations, dtype=np.float64) if iterations is not None
+             and len(iterations) == c.shape[0] else np.arange(c.shape[0]))
+        ax.semilogy(x, c, "-", lw=1.5, label="total")
         for name, values in (terms or {}).items():
             v = np.asarray(values, dtype=np.float64)
-            ax.semilogy(np.arange(v.shape[0]), v, "--", lw=1.0, label=name)
+            ax.semilogy(x if v.shape[0] == x.shape[0] else np.arange(v.shape[0]), v, "--",
+                        lw=1.0, label=name)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     if title:

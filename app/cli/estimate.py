@@ -328,7 +328,8 @@ def _write_plots(args: argparse.Namespace, inp: Inputs, res: Any, integ: Any,
                          title=f"{Path(inp.source).name}: {res.method}")
     plots.save_figure(fig, args.plot, force=args.force)
     fig = plots.plot_cost(res.cost_history if len(res.cost_history) else [res.final_cost],
-                          res.term_history, title=f"{res.method} cost")
+                          res.term_history, title=f"{res.method} cost",
+                          iterations=res.info.get("cost_history_iterations"))
     plots.save_figure(fig, plots.cost_plot_path(args.plot), force=args.force)
 
 
