@@ -4,7 +4,7 @@ Threads (see ``docs/app.md``):
 
 * viser's own server thread (websocket event loop) and its callback thread pool: GUI callbacks
   call :class:`AppState` handlers; nothing heavy runs on the event loop.
-* the optimiser worker, the stitch worker and the timeline player (daemon threads).
+* the optimizer worker, the stitch worker and the timeline player (daemon threads).
 * one *refresh* thread here: state changes only mark topics dirty; this thread redraws them
   at a throttled rate per topic (3D poses ~30 Hz, plots ~5 Hz, panorama preview ~4 Hz, metrics
   ~1 Hz) and does the image encoding (camera frame, panorama JPEG) off the event loop.
@@ -23,6 +23,7 @@ from pathlib import Path
 import viser
 
 from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, course_set_loader, synthetic_dataset
+from app.icon_cache import use_one_icon_zip
 from app.panels.data import DataPanel
 from app.panels.metrics import MetricsPanel
 from app.panels.optimizer import OptimizerPanel
@@ -31,8 +32,13 @@ from app.panels.plots import PlotsPanel
 from app.panels.timeline import TimelinePanel
 from app.scene import SceneView
 from app.state import AppState
+from app.upload_limit import limit_uploads
 
 log = logging.getLogger("imu_panorama.app")
+
+#: Seconds after the first tab connected (its 3D canvas is up) before the JAX warm-up starts,
+#: and the longest wait when no tab connects (then the warm-up starts anyway).
+FIRST_PAGE_SECONDS, NO_TAB_SECONDS = 2.0, 8.0
 
 #: Minimum seconds between two redraws of a topic.
 THROTTLE: dict[str, float] = {
@@ -67,10 +73,12 @@ class ImuPanoramaApp:
     def __init__(self, state: AppState, host: str = "127.0.0.1", port: int = 8080,
                  verbose: bool = False) -> None:
         self.state = state
+        use_one_icon_zip()  # the ~10 button icons: one zip read, not one per icon
         self.server = viser.ViserServer(host=host, port=port, label="imu-panorama",
                                         verbose=verbose)
         self.server.gui.configure_theme(control_width="large", dark_mode=False,
                                         show_logo=False)
+        limit_uploads(self.server, state.upload_limit, self._upload_refused)
         main_panel = self.server.gui.main_panel
         main_panel.dock_right()
         main_panel.set_width(400)
@@ -114,6 +122,13 @@ class ImuPanoramaApp:
         with self._cv:
             self._dirty |= topics
             self._cv.notify()
+
+    def _upload_refused(self, client: viser.ClientHandle | None, filename: str,
+                        reason: str) -> None:
+        if client is not None:  # only the uploading tab is told
+            from app.panels.common import notify
+
+            notify(self.server, client, "Upload", f"{filename}: {reason}", error=True)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         client.camera.position = (3.6, -1.2, 2.0)
@@ -196,7 +211,7 @@ def create_app(
 ) -> ImuPanoramaApp:
     """Build the state and the app; the first dataset loads while the page is already up.
 
-    With ``background`` (default) the dataset loads and the optimiser compiles in a thread, so
+    With ``background`` (default) the dataset loads and the optimizer compiles in a thread, so
     the page answers at once and fills in within seconds; tests pass ``False`` to wait.
     """
     loaders = dataset_loaders(data_dir)
@@ -204,10 +219,26 @@ def create_app(
                      panorama_width=panorama_width)
     app = ImuPanoramaApp(state, host=host, port=port, verbose=verbose)
     if background:
+        _defer_warm_up_until_the_first_page(app)
         threading.Thread(target=_start_state, args=(app,), name="load", daemon=True).start()
     else:
         state.start()
     return app
+
+
+def _defer_warm_up_until_the_first_page(app: ImuPanoramaApp) -> None:
+    """Hold the heavy background work (JAX import + compile, synthetic camera) until the first
+    tab shows the page: on 2 cores they would otherwise slow its first paint by seconds."""
+    served = app.state.page_served
+    served.clear()
+
+    def release_later(seconds: float) -> None:
+        timer = threading.Timer(seconds, served.set)
+        timer.daemon = True
+        timer.start()
+
+    app.server.on_client_connect(lambda _client: release_later(FIRST_PAGE_SECONDS))
+    release_later(NO_TAB_SECONDS)
 
 
 def _start_state(app: ImuPanoramaApp) -> None:
