@@ -48,9 +48,12 @@ class EstimateResult:
         quat: (N, 4) wxyz body -> world, one row per IMU sample, unit norm.
         iterations: iterations run (0 for non-iterative methods).
         final_cost: cost of the returned trajectory (NaN if the method has no cost).
-        cost_history: (iterations + 1,) total cost of the initial estimate and after each
-            iteration (empty for methods without a cost).
-        term_history: per-term weighted cost history, name -> (iterations + 1,).
+        cost_history: total cost of the initial estimate and after each iteration,
+            (iterations + 1,) (empty for methods without a cost). PGD keeps a bounded
+            history: beyond ``PGDConfig.history_limit // 2`` iterations it is decimated, and
+            ``info["cost_history_iterations"]`` gives each entry's iteration.
+        term_history: per-term weighted cost history, name -> same length as
+            ``cost_history``.
         seconds: wall time of the whole estimate (set by :func:`estimate`).
         compile_seconds: JIT compilation time (0 if none).
         optimize_seconds: time of the iterations alone (or of the whole method if not
