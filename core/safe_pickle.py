@@ -253,7 +253,7 @@ def _build_array(shape: Any, dtype: np.dtype[Any], fortran: Any, data: Any) -> n
         load.check_array(load.key, shape, dtype)  # before the data is read
     count = math.prod(shape)
     need = count * dtype.itemsize
-    raw = data.n if isinstance(data, _LazyPayload) and data.kind != "utf8-latin1" else None
+    raw = data.n if isinstance(data, _LazyPayload) and data.kind in _RAW_KINDS else None
     buf = _as_data_bytes(data, need) if raw in (None, need) else b""
     if need != (raw if raw is not None else len(buf)):
         raise _Refused(f"array data has {raw if raw is not None else len(buf)} bytes, shape "
@@ -559,6 +559,8 @@ class _LoadState:
 
 _LOAD: contextvars.ContextVar[_LoadState] = contextvars.ContextVar("safe_pickle_load")
 
+#: lazy payload kinds whose file bytes are the array data as they stand
+_RAW_KINDS = ("bytes", "bytearray", "latin1")
 #: chunk of a lazy payload decoded at a time (UTF-8 text of a Python 3 protocol-2 pickle)
 _DECODE_CHUNK = 1 << 22
 
@@ -599,7 +601,7 @@ class _LazyPayload:
     def read_as_bytes(self, size: int | None) -> bytearray:
         """The payload as array data (a fresh writable buffer). ``size``: the bytes the array
         needs; a payload of another size is refused without reading it (raw kinds)."""
-        if self.kind in ("bytes", "bytearray", "latin1"):
+        if self.kind in _RAW_KINDS:
             if size is not None and size != self.n:
                 raise _Refused(f"array data has {self.n} bytes, the array needs {size}")
             return self.source.read_at(self.offset, self.n)

@@ -448,3 +448,26 @@ def test_opcode_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         load_pickle(path)
     assert "more than 500 pickle opcodes" in _one_line_naming(err, path)
     assert load_pickle(_write(tmp_path / "few.p", pickle.dumps(list(range(10))))) == list(range(10))
+
+
+class _TextStateArray:
+    """Pickles like a uint8 ndarray whose state holds its data as a latin-1 ``str``."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def __reduce__(self) -> tuple[object, ...]:
+        from numpy._core.multiarray import _reconstruct
+
+        state = (1, (len(self.data),), np.dtype(np.uint8), False, self.data.decode("latin1"))
+        return (_reconstruct, (np.ndarray, (0,), b"b"), state)
+
+
+@pytest.mark.parametrize("protocol", [2, 4])
+def test_large_text_array_data(tmp_path: Path, protocol: int) -> None:
+    """Array data given as text (UTF-8 in the file, 1 or 2 bytes per latin-1 char) is checked
+    on its decoded length, not its file length."""
+    data = bytes(np.random.default_rng(1).integers(0, 256, 3 << 19, dtype=np.uint8))
+    path = _write(tmp_path / "t.p", pickle.dumps(_TextStateArray(data), protocol=protocol))
+    got = load_pickle(path)
+    assert isinstance(got, np.ndarray) and got.tobytes() == data
