@@ -19,7 +19,9 @@ times over 20,000 is the per-iteration cost a user pays (loading, compilation, e
 the report cancel out). Beside it: the optimizer's own figure (the report's
 ``optimize_seconds / iterations``) and a reference, a fused ``jit(value_and_grad)`` step
 (autodiff gradient and the projected update in one jitted call, one call per iteration) on
-the same recording; the ratio reference / outside is the figure of merit (issue 12: >= 5).
+the same recording, 1,500 iterations before and after the CLI runs (seconds each, so it sees
+the machine's load as the long run does); the ratio reference / outside is the figure of
+merit (issue 12: >= 5), in wall and in CPU time (the steadier one on a shared machine).
 """
 
 from __future__ import annotations
@@ -152,10 +154,10 @@ def outside_section(samples: ImuSamples, q0: np.ndarray, imu: Path | None,
     with tempfile.TemporaryDirectory(prefix="bench-pgd-") as d:
         work = Path(d)
         _cli_estimate(imu, short_iters, work)  # warm-up: imports, compilation
-        ref_before, ref_cpu_before = reference_ms(samples, q0)
+        ref_before, ref_cpu_before = reference_ms(samples, q0, iters=1500)
         short_s, short_cpu, _ = _cli_estimate(imu, short_iters, work)
         long_s, long_cpu, rep = _cli_estimate(imu, long_iters, work)
-        ref_after, ref_cpu_after = reference_ms(samples, q0)
+        ref_after, ref_cpu_after = reference_ms(samples, q0, iters=1500)
     d_iters = long_iters - short_iters
     outside = 1e3 * (long_s - short_s) / d_iters
     outside_cpu = 1e3 * (long_cpu - short_cpu) / d_iters
