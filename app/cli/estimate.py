@@ -49,7 +49,8 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,
                    help="maximum iterations (default: the method's own; PGD 200)")
-    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", metavar="RATE", type=float,
+                   default=None,
                    help="PGD step size (--lr is the short spelling; default: the method's "
                    "own, PGD 0.02)")
     p.add_argument("--tol", type=float, default=None,

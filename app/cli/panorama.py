@@ -43,7 +43,8 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    help="estimator for --imu / --synthetic (see `imu-panorama estimate --help`)")
     p.add_argument("--iters", type=int, default=None,
                    help="estimator iterations (default: the method's own)")
-    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", metavar="RATE", type=float,
+                   default=None,
                    help="PGD step size (--lr is the short spelling; default: the method's own)")
     p.add_argument("--tol", type=float, default=None,
                    help="estimator tolerance, 0 = all iterations (default: the method's own)")
