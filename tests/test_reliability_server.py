@@ -508,7 +508,7 @@ def _check_snapshot(snap: Any, n: int) -> None:
     decimated past its cap), finite, the trajectory unit norm."""
     its = [r.iteration for r in snap.history]
     assert not its or its[0] == 0, f"cost history does not start at 0: {its[:5]}"
-    assert all(b > a for a, b in zip(its, its[1:])), \
+    assert all(b > a for a, b in zip(its[:-1], its[1:], strict=True)), \
         f"cost history out of order: {its[:5]}...{its[-5:]}"
     if snap.history:
         assert snap.iteration == its[-1]
