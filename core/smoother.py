@@ -68,7 +68,7 @@ from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
 from core.estimate_types import EstimateOptions, EstimateResult
-from core.so3 import hat, left_jacobian_inv, right_jacobian, right_jacobian_inv
+from core.so3 import hat, jacobians_inv, right_jacobian, right_jacobian_inv
 
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
 G0 = 9.80665
@@ -535,11 +535,10 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
     # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
     # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
     r_m, phi = res["motion"][sl], res["phi"][sl]
-    jl_inv = left_jacobian_inv(r_m)
+    J1, jl_inv = jacobians_inv(r_m)
     J0 = np.matmul(jl_inv, _qmat(_qexp(-phi)))  # = -dr/dth_t
     Jb = np.matmul(jl_inv, right_jacobian(phi))
     Jb *= pb.tau[sl, None, None]
-    J1 = right_jacobian_inv(r_m)
     wm = pb.w_motion[sl, None, None]
     wJ0, wJb, wJ1 = J0 * wm, Jb * wm, J1 * wm
     J0T, JbT = np.swapaxes(J0, 1, 2), np.swapaxes(Jb, 1, 2)
@@ -574,16 +573,22 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
 
 
 def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
-                      res: dict[str, np.ndarray] | None = None) -> NormalEquations:
+                      res: dict[str, np.ndarray] | None = None,
+                      work: np.ndarray | None = None) -> NormalEquations:
     """Assemble the Gauss-Newton system at ``st`` straight into the banded layout.
 
     Every sub-block is computed for a chunk of samples at once (batched 3 x 3 products) and
     written through a strided view of the band (``panel[t, p, d] = band[d, 9 t + p]``, the
     memory of the Fortran-ordered band). ``res`` are the residuals of ``st`` if already
-    computed (the line search's)."""
+    computed (the line search's); ``work`` an optional (T, 9, KD + 1) array to hold the band
+    (overwritten; reusing one saves the page faults of a fresh 0.4 KB-per-sample array)."""
     T = st.quat.shape[0]
     res = _residuals(pb, st) if res is None else res
-    panel = np.zeros((T, BLOCK, KD + 1))
+    if work is None:
+        panel = np.zeros((T, BLOCK, KD + 1))
+    else:
+        panel = work
+        panel.fill(0.0)
     Dth = np.zeros((T, 3, 3))
     Dbg = np.zeros((T, 3, 3))
     g = np.zeros((T, BLOCK))
@@ -675,6 +680,7 @@ class Smoother:
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self._res = _residuals(self._pb, self.state)  # residuals of self.state
+        self._work: np.ndarray | None = None  # band storage, reused by every iteration
         self.cost_history: list[float] = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
@@ -690,7 +696,9 @@ class Smoother:
         """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
         p = self.params
         t0 = time.perf_counter()
-        ne = _normal_equations(self._pb, self.state, p, self._res)
+        if self._work is None:
+            self._work = np.empty((self.state.quat.shape[0], BLOCK, KD + 1))
+        ne = _normal_equations(self._pb, self.state, p, self._res, self._work)
         t1 = time.perf_counter()
         try:
             dx = ne.solve(-ne.grad, overwrite=True)

@@ -86,3 +86,13 @@ def left_jacobian_inv(phi: np.ndarray) -> np.ndarray:
     ``Log(Exp(d) Exp(phi)) ~ phi + Jl^-1(phi) d``."""
     phi = np.asarray(phi, dtype=np.float64)
     return _combine(phi, -0.5, _inv_coefficient(np.sum(phi * phi, -1)))
+
+
+def jacobians_inv(phi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(Jr^-1(phi), Jl^-1(phi))`` together (they share everything but the sign of the
+    ``hat(phi) / 2`` term), each (..., 3, 3)."""
+    phi = np.asarray(phi, dtype=np.float64)
+    c = _inv_coefficient(np.sum(phi * phi, -1))
+    sym = _combine(phi, 0.0, c)  # I + c hat^2
+    half = 0.5 * hat(phi)
+    return sym + half, sym - half
