@@ -106,7 +106,8 @@ def run_one(name: str, samples: ImuSamples, repeats: int, reference: bool) -> No
         import smoother_reference
 
         r_wall, r_cpu, q_ref = _best(lambda: smoother_reference.reference_smooth(samples, q0), 1)
-        diff = float(np.max(quat.angle_between(res.quat, q_ref)))
+        rel = quat.multiply(quat.conjugate(q_ref), res.quat)  # 2 asin|vec|: exact near 0
+        diff = float(np.max(2 * np.arcsin(np.minimum(np.linalg.norm(rel[:, 1:], axis=1), 1))))
         print(f"  old solver (tests/smoother_reference.py): {r_wall:.3f} s wall "
               f"({r_cpu:.3f} s CPU): {r_wall / s_wall:.1f}x slower; max orientation "
               f"difference {diff:.2e} rad")

@@ -524,14 +524,14 @@ _CHUNK = 4096
 
 
 def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
-                    q: np.ndarray, a: int, b: int, panel: np.ndarray, Dth: np.ndarray,
+                    q: np.ndarray, a: int, b: int, sub: np.ndarray, Dth: np.ndarray,
                     Dbg: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Add the motion and velocity residuals of steps ``a..b-1`` (t -> t+1): their blocks off
-    the diagonal go straight into ``panel``, the diagonal ones into ``Dth`` / ``Dbg`` (T, 3, 3),
-    the gradient into ``g``. Returns the velocity residuals' IRLS information (b - a,)."""
+    the diagonal go into ``sub`` (the band rows of samples a..b-1, zeroed), the diagonal ones
+    into ``Dth`` / ``Dbg`` (T, 3, 3), the gradient into ``g``. Returns the velocity
+    residuals' IRLS information (b - a,)."""
     sl = slice(a, b)
     n = b - a
-    sub = panel[a:b]
     # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
     # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
     r_m, phi = res["motion"][sl], res["phi"][sl]
@@ -577,26 +577,21 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
                       work: np.ndarray | None = None) -> NormalEquations:
     """Assemble the Gauss-Newton system at ``st`` straight into the banded layout.
 
-    Every sub-block is computed for a chunk of samples at once (batched 3 x 3 products) and
-    written through a strided view of the band (``panel[t, p, d] = band[d, 9 t + p]``, the
-    memory of the Fortran-ordered band). ``res`` are the residuals of ``st`` if already
-    computed (the line search's); ``work`` an optional (T, 9, KD + 1) array to hold the band
-    (overwritten; reusing one saves the page faults of a fresh 0.4 KB-per-sample array)."""
+    The band's memory is ``panel[t, p, d] = band[d, 9 t + p]`` (the Fortran-ordered
+    (KD + 1, 9 T) band LAPACK reads). It is filled a chunk of samples at a time: every
+    sub-block of the chunk is computed at once (batched 3 x 3 products) and written through
+    strided views of a small zeroed scratch that stays in the CPU caches, which is then copied
+    to the chunk's rows (each written once, in order). ``res`` are the residuals of ``st`` if
+    already computed (the line search's); ``work`` an optional (T, 9, KD + 1) array to hold
+    the band (overwritten; reusing one saves a fresh 0.9 KB-per-sample allocation)."""
     T = st.quat.shape[0]
     res = _residuals(pb, st) if res is None else res
-    if work is None:
-        panel = np.zeros((T, BLOCK, KD + 1))
-    else:
-        panel = work
-        panel.fill(0.0)
+    panel = np.empty((T, BLOCK, KD + 1)) if work is None else work
     Dth = np.zeros((T, 3, 3))
     Dbg = np.zeros((T, 3, 3))
     g = np.zeros((T, BLOCK))
-    w_v = np.empty(T - 1)
-    for a in range(0, T - 1, _CHUNK):
-        b = min(a + _CHUNK, T - 1)
-        w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, panel, Dth, Dbg, g)
 
+    # unary terms: heading gauge, absolute-orientation priors, bias prior; bias walk diagonal
     if pb.use_gauge:  # heading gauge on sample 0
         u = pb.yaw_axis0
         Dth[0] += np.outer(u, u) / p.yaw_prior_std**2
@@ -613,14 +608,33 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
     walk[0] += 1.0 / p.gyro_bias_std**2  # prior on the initial bias
     for k in range(3):
         Dbg[:, k, k] += walk
-    _put_lower(panel, Dth, _PTH)
-    _put_lower(panel, Dbg, _PBG)
-    dv = pb.w_vprior.copy()
-    dv[:-1] += w_v
-    dv[1:] += w_v
-    panel[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
-    panel[:-1, _PV:_PV + 3, BLOCK] = -w_v[:, None]  # H[v_t+1, v_t] = -w I
-    panel[:-1, _PBG:_PBG + 3, BLOCK] = -pb.w_bg_walk[:, None]  # H[bg_t+1, bg_t]
+    w_v = np.zeros(T)  # IRLS information of the velocity residual of step t (0 at T-1)
+    w_b = np.zeros(T)
+    w_b[:-1] = pb.w_bg_walk
+
+    def finish_rows(sub: np.ndarray, a: int, b: int) -> None:
+        """Diagonal blocks and scalar couplings of samples a..b-1 (complete by now)."""
+        _put_lower(sub, Dth[a:b], _PTH)
+        _put_lower(sub, Dbg[a:b], _PBG)
+        dv = pb.w_vprior[a:b] + w_v[a:b]
+        dv[1:] += w_v[a:b - 1]
+        if a > 0:
+            dv[0] += w_v[a - 1]
+        sub[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
+        sub[:, _PV:_PV + 3, BLOCK] = -w_v[a:b, None]  # H[v_t+1, v_t] = -w I
+        sub[:, _PBG:_PBG + 3, BLOCK] = -w_b[a:b, None]  # H[bg_t+1, bg_t]
+        panel[a:b] = sub
+
+    scratch = np.empty((min(_CHUNK, T), BLOCK, KD + 1))
+    for a in range(0, T - 1, _CHUNK):
+        b = min(a + _CHUNK, T - 1)
+        sub = scratch[: b - a]
+        sub.fill(0.0)
+        w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, sub, Dth, Dbg, g)
+        finish_rows(sub, a, b)
+    sub = scratch[:1]
+    sub.fill(0.0)
+    finish_rows(sub, T - 1, T)
 
     # gradient of the priors and the bias walk
     g[:, _V] += pb.w_vprior[:, None] * st.velocity
