@@ -40,12 +40,14 @@ one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
   the heading, so the gauge prior above is dropped when they are given. They are unary (one
   sample each), so they add to diagonal blocks only.
 
-Every residual links at most two neighbouring samples, so the Gauss-Newton normal equations
-are block tridiagonal: they are stored in LAPACK lower banded form (``9 T`` rows, bandwidth
-``2 n - 1 = 17``) and solved by a banded Cholesky factorisation
-(:func:`scipy.linalg.cholesky_banded` / :func:`scipy.linalg.cho_solve_banded`), O(T) time and
-memory per iteration. The near-constant bias is a slow random walk instead of single global
-variables, which keeps the matrix banded (no arrowhead / Schur complement needed).
+Every residual links at most two neighbouring samples (the priors one), so the Gauss-Newton
+matrix is block tridiagonal. With the unknowns of a sample ordered (velocity, orientation,
+bias) for the solver its non-zeros lie within ``KD = 11`` of the diagonal; it is assembled
+straight into LAPACK's lower band storage (:class:`NormalEquations`) and solved by a banded
+Cholesky factorisation (``dpbtrf`` / ``dpbtrs``): O(T KD^2) time, O(T) memory per
+iteration (see ``docs/estimation.md`` for the design and the measured alternatives). The
+near-constant bias is a slow random walk instead of single global variables, which keeps
+the matrix banded (no arrowhead / Schur complement needed).
 
 Initialisation: plain gyro integration (:func:`core.integration.integrate`) from ``q_0`` (the
 caller's, usually :func:`core.initial.initial_orientation`: tilt from the accelerometer over
