@@ -169,12 +169,14 @@ class OrientationPriors:
     right perturbation of the sample's orientation) whitened by ``sigma_rad`` and under a Huber
     loss with threshold ``huber_k`` on the whitened norm. When priors are given, the smoother
     drops its heading-gauge prior on sample 0 (the priors fix the heading). A prior touches
-    one sample only, so the normal equations stay block tridiagonal.
+    one sample only, so the normal equations stay block tridiagonal. (With ``M = 0`` the
+    gauge prior stays: nothing else would fix the heading.)
 
     Attributes:
         index: (M,) int, IMU sample indices, ``0 <= index < T``; need not be unique.
-        quat: (M, 4) target orientations, wxyz body -> world.
-        sigma_rad: (M,) or (M, 3) standard deviation of the body-frame tangent error, rad.
+        quat: (M, 4) target orientations, wxyz body -> world (any norm > 0; normalised).
+        sigma_rad: (M,) or (M, 3) standard deviation of the body-frame tangent error, rad
+            (a single number is used for all).
         huber_k: Huber threshold on the whitened residual norm. Default 3.
     """
 
@@ -201,10 +203,12 @@ class OrientationPriors:
         if np.any(nq < 1e-12):
             raise DataError(src, "quat has a zero row")
         sig = np.asarray(self.sigma_rad, dtype=np.float64)
+        if sig.ndim == 0:
+            sig = np.full(m, float(sig))
         if sig.shape == (m,):
             sig = np.repeat(sig[:, None], 3, axis=1)
         if sig.shape != (m, 3) or not (np.isfinite(sig).all() and np.all(sig > 0)):
-            raise DataError(src, f"sigma_rad must be ({m},) or ({m}, 3) positive numbers, "
+            raise DataError(src, f"sigma_rad must be a number, ({m},) or ({m}, 3) positive, "
                             f"got {np.shape(self.sigma_rad)}")
         k = float(self.huber_k)
         if not (np.isfinite(k) and k > 0):
@@ -376,7 +380,7 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
     extra: dict[str, object] = {}
     if priors is not None:
         idx, q_target, info = priors.checked(T)
-        extra = {"use_gauge": False, "prior_index": idx,
+        extra = {"use_gauge": idx.size == 0, "prior_index": idx,
                  "prior_quat_inv": quat.conjugate(q_target), "prior_info": info,
                  "prior_k": float(priors.huber_k)}
     acc = np.asarray(samples.acc[:-1], dtype=np.float64)

@@ -206,6 +206,10 @@ def test_priors_validation() -> None:
                    {"sigma_rad": np.ones((2, 2))}, {"huber_k": -1.0}):
         with pytest.raises(DataError):
             Smoother(s, q0, priors=OrientationPriors(**{**ok, **change}))
+    # no priors at all: the heading gauge stays, so the system is still positive definite
+    empty = OrientationPriors(np.zeros(0, int), np.zeros((0, 4)), np.zeros(0))
+    res = Smoother(s, q0, priors=empty).run()
+    np.testing.assert_allclose(res.quat, Smoother(s, q0).run().quat, atol=1e-12)
 
 
 def _pgd_tilt(samples: ImuSamples, truth: np.ndarray) -> float:
