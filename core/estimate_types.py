@@ -23,7 +23,8 @@ class EstimateOptions:
 
     Attributes:
         iters: maximum number of iterations (iterative methods only).
-        lr: learning rate alpha of projected gradient descent (unitless step on the sphere).
+        learning_rate: step size of projected gradient descent (unitless step on the
+            sphere; :attr:`core.optimizer.PGDConfig.learning_rate`).
         tol: stop when the relative cost decrease per iteration falls below ``tol``;
             0 runs all ``iters`` iterations.
         progress: called after each block of iterations as ``progress(done, total, cost)``.
@@ -31,7 +32,7 @@ class EstimateOptions:
     """
 
     iters: int | None = None
-    lr: float | None = None
+    learning_rate: float | None = None
     tol: float | None = None
     progress: ProgressFn | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
