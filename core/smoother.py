@@ -805,5 +805,6 @@ def run_estimator(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
         iterations=sm.iterations, final_cost=float(hist[-1]), cost_history=hist,
         optimize_seconds=seconds,
         info={"params": dataclasses.asdict(params), "converged": bool(sm.converged),
-              "gyro_bias_mean_rad_s": [float(x) for x in sm.state.gyro_bias.mean(axis=0)]},
+              "gyro_bias_mean_rad_s": [float(x) for x in sm.state.gyro_bias.mean(axis=0)],
+              "step_seconds": {k: float(v) for k, v in sm.timings.items()}},
     )
