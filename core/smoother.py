@@ -350,6 +350,7 @@ class _Problem:
     prior_info: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) 1/rad^2
     prior_k: float = 3.0
     acc_hat: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (T-1,) [a]x
+    acc_soa: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))  # acc.T, contiguous
     acc_cross2: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # [a]x^T [a]x
 
 
@@ -389,6 +390,7 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
         acc_cross2[:, k, k] += np.sum(acc * acc, -1)
     return _Problem(
         acc_hat=hat(acc),
+        acc_soa=np.ascontiguousarray(acc.T),
         acc_cross2=acc_cross2,
         tau=tau,
         gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
@@ -403,16 +405,58 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
     )
 
 
+def _conj_mul(a: tuple, b: tuple) -> tuple:
+    """``conj(a) o b`` of component-major quaternions (tuples of four (N,) arrays)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw + ax * bx + ay * by + az * bz,
+            aw * bx - ax * bw - ay * bz + az * by,
+            aw * by + ax * bz - ay * bw - az * bx,
+            aw * bz - ax * by + ay * bx - az * bw)
+
+
+def _log_soa(w: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotation vectors (3, N), rad, angle in [0, pi], of unit quaternions (w (N,), v (3, N))."""
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    small = n2 < 1e-12
+    n = np.sqrt(np.where(small, 1.0, n2))
+    ws = np.where(small, w, 1.0)
+    ratio = np.where(small, 2.0 / ws - 2.0 * n2 / (3.0 * ws**3), 2.0 * np.arctan2(n, w) / n)
+    return v * (ratio * sign)
+
+
 def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
-    """Unwhitened residuals of the current state (and the step rotation vectors ``phi``)."""
+    """Unwhitened residuals of the current state (and the step rotation vectors ``phi``), each
+    (T-1, 3) (priors (M, 3)). Computed component-major (contiguous rows) and laid out once."""
     q = st.quat
+    qc = np.ascontiguousarray(q.T)  # (4, T)
+    a = tuple(qc[k, :-1] for k in range(4))
+    b = tuple(qc[k, 1:] for k in range(4))
+    rel = _conj_mul(a, b)  # q_t^-1 q_{t+1}
     phi = pb.tau[:, None] * (pb.gyro - st.gyro_bias[:-1])
-    rel = _qmul(_qconj(q[:-1]), q[1:])
-    r_m = _qlog(_qmul(_qconj(_qexp(phi)), rel))
-    a_world = _qrot(q[:-1], pb.acc)
-    r_v = st.velocity[1:] - st.velocity[:-1] - pb.tau[:, None] * G0 * (a_world - _E3)
+    phT = np.ascontiguousarray(phi.T)
+    th2 = phT[0] * phT[0] + phT[1] * phT[1] + phT[2] * phT[2]
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    k = np.where(small, 0.5 - th2 / 48.0, np.sin(0.5 * th) / np.where(small, 1.0, th))
+    E = (np.cos(0.5 * th), phT[0] * k, phT[1] * k, phT[2] * k)
+    m = _conj_mul(E, rel)  # Exp(phi)^-1 q_t^-1 q_{t+1}
+    r_m = _log_soa(m[0], np.stack(m[1:]))
+    # R_t a_t = a + 2 w (u x a) + 2 u x (u x a), u = vec(q_t)
+    acc = pb.acc_soa
+    w0, ux, uy, uz = a
+    tx = 2.0 * (uy * acc[2] - uz * acc[1])
+    ty = 2.0 * (uz * acc[0] - ux * acc[2])
+    tz = 2.0 * (ux * acc[1] - uy * acc[0])
+    aw = np.empty_like(acc)
+    aw[0] = acc[0] + w0 * tx + (uy * tz - uz * ty)
+    aw[1] = acc[1] + w0 * ty + (uz * tx - ux * tz)
+    aw[2] = acc[2] - 1.0 + w0 * tz + (ux * ty - uy * tx)  # minus e3
+    r_v = st.velocity[1:] - st.velocity[:-1] - (pb.tau * G0)[:, None] * aw.T
     return {
-        "motion": r_m,
+        "motion": np.ascontiguousarray(r_m.T),
         "phi": phi,
         "vel": r_v,
         "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
@@ -439,10 +483,11 @@ def _sq(a: np.ndarray) -> np.ndarray:
 def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float:
     """Robust cost (sum of squared whitened residuals / 2, Huber on velocity and priors)."""
     r = _residuals(pb, st) if res is None else res
-    c = 0.5 * np.dot(pb.w_motion, _sq(r["motion"]))
+    # einsum, not np.dot: OpenBLAS threads a 57k-long ddot, which costs ms on a busy machine
+    c = 0.5 * np.einsum("i,ij,ij->", pb.w_motion, r["motion"], r["motion"])
     c += np.sum(_huber_cost(pb.w_vel * _sq(r["vel"]), p.huber_k))
-    c += 0.5 * np.dot(pb.w_vprior, _sq(st.velocity))
-    c += 0.5 * np.dot(pb.w_bg_walk, _sq(r["bg_walk"]))
+    c += 0.5 * np.einsum("i,ij,ij->", pb.w_vprior, st.velocity, st.velocity)
+    c += 0.5 * np.einsum("i,ij,ij->", pb.w_bg_walk, r["bg_walk"], r["bg_walk"])
     c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
     if pb.prior_index.size:
         c += np.sum(_huber_cost(np.sum(pb.prior_info * r["prior"] ** 2, -1), pb.prior_k))
