@@ -88,3 +88,18 @@ def test_without_time_offset_or_rotation_estimation() -> None:
     assert res.accepted and res.time_offset_s == 0.0
     np.testing.assert_array_equal(res.R_body_cam, np.eye(3))
     assert yaw_mae_deg(res.quat, rig.truth_quat)[0] < 0.3
+
+
+def test_a_gyro_saturating_spin_is_bridged_by_matching_across_the_break() -> None:
+    # a 600 deg/s spin beyond the gyro's range: the IMU-only heading is off by ~10 degrees
+    # after it, and no consecutive frames overlap during it (the chain breaks)
+    rig = vision_rig(0, saturation=True, duration_s=10.0)
+    res = refine_with_camera(rig.samples, rig.q0, rig.imu_quat, rig.camera)
+    yaw0, _ = yaw_mae_deg(rig.imu_quat, rig.truth_quat)
+    yaw1, tilt1 = yaw_mae_deg(res.quat, rig.truth_quat)
+    assert res.accepted and "re-aligned" in res.reason, res.reason
+    assert yaw0 > 5.0 and yaw1 < 0.5, (yaw0, yaw1)
+    assert tilt1 < 0.3
+    no_reloc = refine_with_camera(rig.samples, rig.q0, rig.imu_quat, rig.camera,
+                                  params=RefineParams(relocalize=False, guard=False))
+    assert yaw_mae_deg(no_reloc.quat, rig.truth_quat)[0] > 2 * yaw1  # the re-alignment counts

@@ -46,9 +46,11 @@ def yaw_mae_deg(q: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 @lru_cache(maxsize=8)
 def vision_rig(seed: int = 0, duration_s: float = 9.0, delay_s: float = 0.04,
                misalignment_deg: float = 1.5, world: str = "st_fagans_interior_1k.jpg",
-               yaw_bias_dps: float = 0.0, yaw_sweep_deg: float = 400.0) -> VisionRig:
+               yaw_bias_dps: float = 0.0, yaw_sweep_deg: float = 400.0,
+               saturation: bool = False) -> VisionRig:
     rig = make_rig(seed, duration_s=duration_s, static_s=2.0, camera_start_s=2.0,
-                   with_camera=False, yaw_sweep_deg=yaw_sweep_deg, gyro_bias_walk=0.0)
+                   with_camera=False, yaw_sweep_deg=yaw_sweep_deg, gyro_bias_walk=0.0,
+                   saturation=saturation)
     samples, _ = calibrate(rig.raw_imu, rig.calibration)
     if yaw_bias_dps:
         gyro = samples.gyro.copy()

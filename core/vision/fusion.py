@@ -182,8 +182,8 @@ def _between(R: np.ndarray, i: np.ndarray, j: np.ndarray, M: np.ndarray):
 
 def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndarray,
                          pairs: list[PairRotation], node_of_frame: np.ndarray,
-                         R_body_cam: np.ndarray, params: FusionParams | None = None
-                         ) -> FusionResult:
+                         R_body_cam: np.ndarray, params: FusionParams | None = None,
+                         imu_scale: np.ndarray | None = None) -> FusionResult:
     """Rotation averaging of the frame graph (see the module docstring).
 
     Args:
@@ -195,6 +195,8 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
         node_of_frame: (F,) node index of each frame (-1: no node).
         R_body_cam: (3, 3) camera -> body rotation.
         params: :class:`FusionParams`.
+        imu_scale: (K-1,) factor on the information of each IMU factor (e.g. small where
+            the gyro saturated inside the gap), default 1.
     """
     p = params or FusionParams()
     K = R_init.shape[0]
@@ -205,6 +207,8 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     M_imu = np.swapaxes(R_imu[ii], 1, 2) @ R_imu[jj]
     tau = np.maximum(np.diff(node_ts), 1e-4)
     w_imu = 1.0 / (p.imu_rw**2 * tau + (p.imu_bias_std * tau) ** 2)
+    if imu_scale is not None:
+        w_imu = w_imu * np.asarray(imu_scale, dtype=np.float64)
     # gyro-bias correction: piecewise linear in time, knots every bias_knot_s (blocks K..K+S-1)
     span = float(node_ts[-1] - node_ts[0]) if K > 1 else 0.0
     S = max(2, int(np.ceil(span / p.bias_knot_s)) + 1)

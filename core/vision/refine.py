@@ -39,6 +39,7 @@ from .fusion import FusionParams, correct_samples, fuse_frame_rotations, sample_
 from .guard import GuardParams, check_refinement
 from .pairs import PairParams, select_pairs
 from .relative import MatchParams, PairRotation, frame_rays, match_pairs
+from .relocalize import align_components, chain_components, cross_component_pairs
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,10 @@ class RefineParams:
             start's heading by 0.13 deg on the webcam rig).
         use_smoother: run the IMU smoother with the frame priors (else interpolate the
             per-frame corrections between frames). Default True.
+        relocalize: match across breaks of the frame chain without the orientation prior
+            and re-align the initial rotations (:mod:`.relocalize`). Default True.
+        saturated_weight: factor on the information of IMU factors whose gap contains a
+            saturated gyro sample. Default 1e-4.
         guard: run the ground-truth-free acceptance checks. Default True.
         seed: RANSAC seed. Default 0.
         features, pairs, match, calib, fusion, guard_params: the stages' settings.
@@ -78,6 +83,8 @@ class RefineParams:
     heading_window_s: float = 1.0
     smoother_bias_walk: float = 2e-3
     use_smoother: bool = True
+    relocalize: bool = True
+    saturated_weight: float = 1e-4
     guard: bool = True
     seed: int = 0
     features: FeatureParams = field(default_factory=FeatureParams)
@@ -358,8 +365,10 @@ class _Run:
         node_of[frames_in] = np.arange(frames_in.size)
         self.node_ts = node_ts_all[frames_in]
         self.R_imu_n = quat.to_matrix(quat.slerp(its, self.q_imu, self.node_ts))
-        fr = fuse_frame_rotations(self.R_imu_n, self.node_ts, self.R_imu_n, self.seq, node_of,
-                                  self.R_bc, p.fusion)
+        imu_scale = _saturated_gap_scale(self.samples, self.node_ts, p.saturated_weight)
+        R0, cross = self.relocalize(node_of)
+        fr = fuse_frame_rotations(R0, self.node_ts, self.R_imu_n, self.seq + cross, node_of,
+                                  self.R_bc, p.fusion, imu_scale)
         self.report("fusion", 0.4)
         loops: list[PairRotation] = []
         if p.loop_closures:
@@ -373,9 +382,11 @@ class _Run:
                                     p.match, base_radius_px=math.inf, seed=p.seed + 1)
             self.report("fusion", 0.7)
             if loops:
-                fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n, self.seq + loops,
-                                          node_of, self.R_bc, p.fusion)
+                fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n,
+                                          self.seq + cross + loops, node_of, self.R_bc,
+                                          p.fusion, imu_scale)
         self.fr = fr
+        loops = cross + loops
         all_pairs = [x for x in self.seq + loops if node_of[x.i] >= 0 and node_of[x.j] >= 0]
         # pairs the robust loss turned down do not count as used
         w = fr.pair_weight if fr.pair_weight.shape[0] == len(all_pairs) else \
@@ -385,6 +396,23 @@ class _Run:
         self.n_loops = sum(1 for x in self.kept if id(x) in loop_ids)
         self.used = int(np.count_nonzero(self.usable & inside))
         return ""
+
+    def relocalize(self, node_of: np.ndarray) -> tuple[np.ndarray, list[PairRotation]]:
+        """Cross-component pairs across breaks of the frame chain and the initial rotations
+        aligned with them (:mod:`.relocalize`)."""
+        if not self.p.relocalize:
+            return self.R_imu_n, []
+        usable = self.usable & (node_of >= 0)
+        comps = chain_components(self.K, usable, self.seq)
+        if len(comps) < 2:
+            return self.R_imu_n, []
+        cross = cross_component_pairs(comps, self.fs, self.rays, self.cam, self.p.match,
+                                      seed=self.p.seed + 2)
+        R0, n = align_components(self.R_imu_n, node_of, comps, cross, self.R_bc)
+        if n:
+            self.notes.append(f"{n} break{'s' if n > 1 else ''} of the frame chain "
+                              "re-aligned by matching across them")
+        return R0, cross
 
     def smoother(self) -> str:
         """Back to every IMU sample: the smoother with the frame priors."""
@@ -422,6 +450,24 @@ class _Run:
         g = {"overlap_imu": v.overlap_imu, "overlap_refined": v.overlap_refined,
              "gravity_imu_deg": v.gravity_imu_deg, "gravity_refined_deg": v.gravity_refined_deg}
         return self.result(v.accepted, v.reason + tail, q_ref if v.accepted else self.q_imu, g)
+
+
+def _saturated_gap_scale(samples: ImuSamples, node_ts: np.ndarray,
+                         weight: float) -> np.ndarray:
+    """(K-1,) ``weight`` for node gaps containing a saturated gyro sample, else 1."""
+    scale = np.ones(max(node_ts.shape[0] - 1, 0))
+    sat = samples.gyro_saturated
+    if sat is None or scale.size == 0:
+        return scale
+    bad = np.asarray(sat, dtype=bool).reshape(len(samples), -1).any(axis=1)
+    if not bad.any():
+        return scale
+    c = np.concatenate([[0], np.cumsum(bad)])
+    ts = np.asarray(samples.ts, dtype=np.float64)
+    lo = np.searchsorted(ts, node_ts[:-1], side="left")
+    hi = np.searchsorted(ts, node_ts[1:], side="right")
+    scale[(c[np.minimum(hi, ts.shape[0])] - c[lo]) > 0] = weight
+    return scale
 
 
 def _keep_start_heading(samples: ImuSamples, q_ref: np.ndarray, q_imu: np.ndarray,
