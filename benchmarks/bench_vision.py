@@ -50,13 +50,32 @@ def _mae(q: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(m[2]), float(max(m[0], m[1]))
 
 
-def _psnr(camera: Camera, R: np.ndarray, world: np.ndarray, width: int) -> float:
+def _psnr(camera: Camera, R: np.ndarray, world: np.ndarray, width: int) -> tuple[float, float]:
+    """(PSNR, shift-aligned PSNR) of the panorama against the world image, dB."""
     proj = Equirectangular(width)
     st = Stitcher(proj, PinholeCamera(), blend="mean", exposure="match")
     used = np.isfinite(R).all(axis=(1, 2))
     stitch(st, camera, FrameOrientations(R=np.where(used[:, None, None], R, np.nan),
                                          used=used))
-    return masked_psnr(st.image(), world_reference(world, proj), fit_gain=True)
+    img = st.image()
+    ref = world_reference(world, proj)
+    return masked_psnr(img, ref, fit_gain=True), masked_psnr(_aligned(img, ref), ref,
+                                                             fit_gain=True)
+
+
+def _aligned(img: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``img`` (RGBA) shifted by the sub-pixel translation that best aligns it with ``ref``
+    (phase correlation over the covered pixels): the panorama's global offset is not
+    observable from the frames, so the issue scores panoramas shift-aligned."""
+    m = (img[..., 3] == 255).astype(np.float32)
+    a = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY).astype(np.float32) * m
+    b = cv2.cvtColor(np.clip(ref, 0, 255).astype(np.uint8),
+                     cv2.COLOR_RGB2GRAY).astype(np.float32) * m
+    (dx, dy), _ = cv2.phaseCorrelate(a, b)
+    M = np.float32([[1, 0, dx], [0, 1, dy]])
+    h, w = img.shape[:2]
+    return cv2.warpAffine(img, M, (w, h), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0, 0))
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -135,8 +154,9 @@ def main() -> None:
         print(f"  vs VICON: IMU {r['vicon_imu'][0]:.3f} / {r['vicon_imu'][1]:.3f} -> refined "
               f"{r['vicon_ref'][0]:.3f} / {r['vicon_ref'][1]:.3f} deg")
         p = r["psnr"]
-        print(f"  panorama PSNR (gain fitted): IMU {p['imu']:.2f} dB, refined "
-              f"{p['refined']:.2f} dB, true rotations {p['truth']:.2f} dB")
+        print(f"  panorama PSNR (gain fitted): IMU {p['imu'][0]:.2f} dB, refined "
+              f"{p['refined'][0]:.2f} dB, true rotations {p['truth'][0]:.2f} dB; shift-aligned: "
+              f"{p['imu'][1]:.2f} / {p['refined'][1]:.2f} / {p['truth'][1]:.2f} dB")
         print(f"  time offset: true {r['offset_true_ms']:.1f} ms, estimated "
               f"{r['offset_est_ms']:.1f} ms; camera rotation true {r['rot_true_deg']:.2f} deg, "
               f"estimated {rep['camera_rotation_deg']:.2f} deg, error {r['rot_err_deg']:.3f} deg")
