@@ -9,8 +9,9 @@ Stages (each reported to ``progress(stage, fraction)`` and timed in
 3. ``calibration``: time offset and camera-to-body rotation (:mod:`.calib`);
 4. ``fusion``: rotation averaging over the frames (:mod:`.fusion`), then loop-closure pairs
    selected with the corrected orientations, matched, and a second averaging with them;
-5. ``smoother``: the frame rotations as unary priors of the banded IMU smoother (one
-   trajectory per IMU sample);
+5. ``smoother``: back to one trajectory per IMU sample: the per-frame corrections slerped
+   between frames (default) or the frame rotations as unary priors of the banded IMU
+   smoother (``use_smoother``);
 6. ``guard``: ground-truth-free acceptance (:mod:`.guard`).
 
 Bad camera content never raises: the result has ``accepted=False`` and a reason
@@ -62,8 +63,11 @@ class RefineParams:
             priors, rad/s/sqrt(s). Default 2e-3 (the IMU-only default, 1e-4, keeps the bias
             nearly constant: with priors only after the static start it then bent the
             start's heading by 0.13 deg on the webcam rig).
-        use_smoother: run the IMU smoother with the frame priors (else interpolate the
-            per-frame corrections between frames). Default True.
+        use_smoother: run the IMU smoother with the frame rotations as priors; else (default
+            False) the per-frame world-frame corrections are slerped between frame times and
+            applied to the IMU-only trajectory. Measured on four 40 s webcam rigs, yaw MAE vs
+            VICON smoother / interpolation: 0.21 / 0.15, 0.20 / 0.08, 0.68 / 0.66 and (gyro
+            saturated) 0.10 / 0.14 deg, with the same roll/pitch and gravity consistency.
         relocalize: match across breaks of the frame chain without the orientation prior
             and re-align the initial rotations (:mod:`.relocalize`). Default True.
         saturated_weight: factor on the information of IMU factors whose gap contains a
@@ -82,7 +86,7 @@ class RefineParams:
     prior_sigma_deg: float = 0.05
     heading_window_s: float = 1.0
     smoother_bias_walk: float = 2e-3
-    use_smoother: bool = True
+    use_smoother: bool = False
     relocalize: bool = True
     saturated_weight: float = 1e-4
     guard: bool = True
