@@ -103,3 +103,21 @@ def test_a_gyro_saturating_spin_is_bridged_by_matching_across_the_break() -> Non
     no_reloc = refine_with_camera(rig.samples, rig.q0, rig.imu_quat, rig.camera,
                                   params=RefineParams(relocalize=False, guard=False))
     assert yaw_mae_deg(no_reloc.quat, rig.truth_quat)[0] > 2 * yaw1  # the re-alignment counts
+
+
+def test_camera_200ms_early_is_found_and_the_static_start_keeps_its_tilt() -> None:
+    # frames stamped 200 ms early (time_offset +0.2 s); before the first frame only the
+    # heading of the correction is applied, so the static start keeps the IMU-only tilt
+    rig = vision_rig(1, delay_s=-0.2, yaw_bias_dps=1.0, world="empty_warehouse_01_1k.jpg")
+    res = refine_with_camera(rig.samples, rig.q0, rig.imu_quat, rig.camera)
+    assert res.accepted, res.reason
+    assert abs(res.time_offset_s - 0.2) < 0.005
+    yaw0, tilt0 = yaw_mae_deg(rig.imu_quat, rig.truth_quat)
+    yaw1, tilt1 = yaw_mae_deg(res.quat, rig.truth_quat)
+    assert yaw1 < 0.3 * yaw0 and tilt1 <= tilt0 + 0.02, (yaw0, yaw1, tilt0, tilt1)
+    start = rig.samples.ts < rig.camera.ts[0] + res.time_offset_s
+    tilt = quat.angle_between(  # the correction before the first frame is about world z only
+        quat.multiply(res.quat[start], quat.conjugate(rig.imu_quat[start])),
+        np.array([1.0, 0.0, 0.0, 0.0]))
+    ang = quat.to_rotvec(quat.multiply(res.quat[start], quat.conjugate(rig.imu_quat[start])))
+    assert np.all(np.abs(ang[:, :2]) < 1e-9) and np.isfinite(tilt).all()

@@ -282,21 +282,36 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
                         bias_knots_t=knots, bias=bias)
 
 
+def _heading_only(C: np.ndarray) -> np.ndarray:
+    """The rotation about world z closest to each rotation matrix ``C`` (..., 3, 3), as
+    quaternions (..., 4)."""
+    psi = np.arctan2(C[..., 1, 0] - C[..., 0, 1], C[..., 0, 0] + C[..., 1, 1])
+    z = np.zeros_like(psi)
+    return np.stack([np.cos(psi / 2), z, z, np.sin(psi / 2)], -1)
+
+
 def correct_samples(imu_ts: np.ndarray, imu_quat: np.ndarray, node_ts: np.ndarray,
                     R_imu_nodes: np.ndarray, R_nodes: np.ndarray) -> np.ndarray:
     """Apply the per-node world-frame corrections ``C_n = R_n R_imu,n^T`` to every IMU sample:
-    ``q(t) = C(t) q_imu(t)`` with ``C`` slerped between node times (held constant before the
-    first and after the last node). Returns (N, 4) wxyz body -> world."""
-    C = quat.from_matrix(R_nodes @ np.swapaxes(R_imu_nodes, 1, 2))
+    ``q(t) = C(t) q_imu(t)`` with ``C`` slerped between node times. Before the first and
+    after the last node only the heading part of the nearest correction is applied (the
+    IMU-only tilt is good there, e.g. over the static start; the heading drift is what the
+    camera corrects). Returns (N, 4) wxyz body -> world."""
+    Cm = R_nodes @ np.swapaxes(R_imu_nodes, 1, 2)
+    C = quat.from_matrix(Cm)
     # keep a continuous sign for slerp
     for k in range(1, C.shape[0]):
         if np.dot(C[k], C[k - 1]) < 0:
             C[k] = -C[k]
-    t = np.clip(np.asarray(imu_ts, dtype=np.float64), node_ts[0], node_ts[-1])
+    t = np.asarray(imu_ts, dtype=np.float64)
+    tc = np.clip(t, node_ts[0], node_ts[-1])
     if node_ts.shape[0] == 1:
         Ct = np.repeat(C, t.shape[0], axis=0)
     else:
-        Ct = quat.slerp(node_ts, C, t)
+        Ct = quat.slerp(node_ts, C, tc)
+    before, after = t < node_ts[0], t > node_ts[-1]
+    Ct[before] = _heading_only(Cm[0])
+    Ct[after] = _heading_only(Cm[-1])
     return quat.normalize(quat.multiply(Ct, imu_quat))
 
 
