@@ -99,6 +99,7 @@ class FusionResult:
     iterations: int
     bias_knots_t: np.ndarray | None = None
     bias: np.ndarray | None = None
+    R_body_cam: np.ndarray | None = None
 
 
 def _hat(v: np.ndarray) -> np.ndarray:
@@ -180,10 +181,16 @@ def _between(R: np.ndarray, i: np.ndarray, j: np.ndarray, M: np.ndarray):
     return r, Ji, Jj
 
 
+def pairs_in(pairs: list[PairRotation], node_of_frame: np.ndarray) -> list[PairRotation]:
+    """The pairs whose two frames both have a node."""
+    return [x for x in pairs if node_of_frame[x.i] >= 0 and node_of_frame[x.j] >= 0]
+
+
 def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndarray,
                          pairs: list[PairRotation], node_of_frame: np.ndarray,
                          R_body_cam: np.ndarray, params: FusionParams | None = None,
-                         imu_scale: np.ndarray | None = None) -> FusionResult:
+                         imu_scale: np.ndarray | None = None,
+                         refine_camera_rotation: bool = False) -> FusionResult:
     """Rotation averaging of the frame graph (see the module docstring).
 
     Args:
@@ -197,6 +204,9 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
         params: :class:`FusionParams`.
         imu_scale: (K-1,) factor on the information of each IMU factor (e.g. small where
             the gyro saturated inside the gap), default 1.
+        refine_camera_rotation: estimate ``R_body_cam`` in the averaging too (one global
+            right perturbation, finite-difference Jacobians; prior std 5 deg around the
+            given one); the result's ``R_body_cam``.
     """
     p = params or FusionParams()
     K = R_init.shape[0]
@@ -221,8 +231,13 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     Jb0 = (tau * (1.0 - u))[:, None, None] * eye
     Jb1 = (tau * u)[:, None, None] * eye
     w_walk = 1.0 / (p.bias_walk**2 * p.bias_knot_s)
+    R_bc = np.array(R_body_cam, dtype=np.float64, copy=True)
+    kc = K + S  # block of the camera-rotation perturbation
+    n_blocks = K + S + (1 if refine_camera_rotation else 0)
+    Rij_all = np.stack([x.R for x in pairs_in(pairs, node_of_frame)]) if \
+        refine_camera_rotation and pairs_in(pairs, node_of_frame) else None
     # vision factors
-    pr = [x for x in pairs if node_of_frame[x.i] >= 0 and node_of_frame[x.j] >= 0]
+    pr = pairs_in(pairs, node_of_frame)
     vi = np.array([node_of_frame[x.i] for x in pr], dtype=np.int64)
     vj = np.array([node_of_frame[x.j] for x in pr], dtype=np.int64)
     if pr:
@@ -243,7 +258,7 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     it = 0
     while it < p.iterations:
         it += 1
-        ne = _Normal(K + S)
+        ne = _Normal(n_blocks)
         if K > 1:
             b_mid = (1.0 - u)[:, None] * bias[seg] + u[:, None] * bias[seg + 1]
             M_corr = M_imu @ _exp(-tau[:, None] * b_mid)  # rates minus the bias correction
@@ -260,7 +275,19 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
             z2 = w_vis0 * np.sum(r * r, -1)
             robust = 1.0 / (1.0 + z2 / p.cauchy_k**2)
             w_vis = w_vis0 * robust
-            ne.binary(vi, vj, Ji, Jj, r, w_vis)
+            if Rij_all is not None:
+                h = 1e-6
+                Jc = np.empty((vi.size, 3, 3))
+                for k in range(3):
+                    Rk = R_bc @ _exp(h * np.eye(3)[k][None])[0]
+                    Mk = Rk @ np.swapaxes(Rij_all, 1, 2) @ Rk.T
+                    rk, _, _ = _between(R, vi, vj, Mk)
+                    Jc[:, :, k] = (rk - r) / h
+                ne.factor([(vi, Ji), (vj, Jj), (np.full(vi.size, kc), Jc)], r, w_vis)
+                ne.unary(np.array([kc]), np.eye(3)[None], np.zeros((1, 3)),
+                         np.array([1.0 / np.radians(5.0) ** 2]))
+            else:
+                ne.binary(vi, vj, Ji, Jj, r, w_vis)
         up = np.einsum("kji,j->ki", R, _E3)
         ne.unary(np.arange(K), _hat(up), up - g_up, w_tilt)
         # heading gauge on node 0 (rank-1: only the rotation about the vertical)
@@ -269,8 +296,11 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
         if not np.all(np.isfinite(dx)):
             break
         d = dx[:K]
-        bias = bias + dx[K:]
+        bias = bias + dx[K:K + S]
         R = R @ _exp(d)
+        if Rij_all is not None:
+            R_bc = R_bc @ _exp(dx[kc][None])[0]
+            M_vis = R_bc @ np.swapaxes(Rij_all, 1, 2) @ R_bc.T
         if np.degrees(np.abs(d).max()) < p.tol_deg:
             break
     if vi.size:
@@ -279,7 +309,7 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     else:
         resid = np.zeros(0)
     return FusionResult(R=R, pair_residual_deg=resid, pair_weight=robust, iterations=it,
-                        bias_knots_t=knots, bias=bias)
+                        bias_knots_t=knots, bias=bias, R_body_cam=R_bc)
 
 
 def _heading_only(C: np.ndarray) -> np.ndarray:

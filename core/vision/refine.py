@@ -70,6 +70,9 @@ class RefineParams:
             saturated) 0.10 / 0.14 deg, with the same roll/pitch and gravity consistency.
         relocalize: match across breaks of the frame chain without the orientation prior
             and re-align the initial rotations (:mod:`.relocalize`). Default True.
+        fusion_camera_rotation: re-estimate ``R_body_cam`` in a last averaging with all
+            pairs (a global unknown of the frame graph). Default True (webcam rig 0: its
+            error 0.35 -> 0.04 deg, panorama 29.8 -> 33.3 dB against 33.8 with the truth).
         saturated_weight: factor on the information of IMU factors whose gap contains a
             saturated gyro sample. Default 1e-4.
         guard: run the ground-truth-free acceptance checks. Default True.
@@ -88,6 +91,7 @@ class RefineParams:
     smoother_bias_walk: float = 2e-3
     use_smoother: bool = False
     relocalize: bool = True
+    fusion_camera_rotation: bool = True
     saturated_weight: float = 1e-4
     guard: bool = True
     seed: int = 0
@@ -389,6 +393,13 @@ class _Run:
                 fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n,
                                           self.seq + cross + loops, node_of, self.R_bc,
                                           p.fusion, imu_scale)
+        if p.fusion_camera_rotation and p.estimate_camera_rotation:
+            fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n,
+                                      self.seq + cross + loops, node_of, self.R_bc, p.fusion,
+                                      imu_scale, refine_camera_rotation=True)
+            if fr.R_body_cam is not None and _rotation_angle_deg(fr.R_body_cam) <= \
+                    p.calib.max_rotation_deg:
+                self.R_bc = fr.R_body_cam
         self.fr = fr
         loops = cross + loops
         all_pairs = [x for x in self.seq + loops if node_of[x.i] >= 0 and node_of[x.j] >= 0]
