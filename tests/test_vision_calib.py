@@ -39,3 +39,15 @@ def test_negative_delay_and_too_few_pairs() -> None:
     assert abs(res.time_offset_s - 0.12) < 0.005, res
     few = estimate_calibration(pairs[:5], rig.camera.ts, rig.samples.ts, rig.imu_quat)
     assert few.time_offset_s == 0.0 and "too few" in few.note
+
+
+def test_the_refinement_recovers_the_camera_rotation_in_the_averaging() -> None:
+    from core.vision import refine_with_camera
+
+    rig = vision_rig(0, delay_s=0.06, misalignment_deg=2.0)
+    res = refine_with_camera(rig.samples, rig.q0, rig.imu_quat, rig.camera)
+    err = np.degrees(np.linalg.norm(quat.to_rotvec(quat.from_matrix(
+        res.R_body_cam @ rig.R_body_cam.T))))
+    assert res.accepted and err < 0.15, (res.reason, err)
+    assert abs(res.time_offset_s - rig.time_offset_s) < 0.005
+    assert abs(res.report()["camera_rotation_deg"] - 2.0) < 0.15
