@@ -676,11 +676,12 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
         sub[:, _PBG:_PBG + 3, BLOCK] = -w_b[a:b, None]  # H[bg_t+1, bg_t]
         panel[a:b] = sub
 
-    scratch = np.empty((min(_CHUNK, T), BLOCK, KD + 1))
+    # every chunk assigns the same band positions (each once), so the structural zeros of the
+    # scratch stay zero from its allocation on
+    scratch = np.zeros((min(_CHUNK, T), BLOCK, KD + 1))
     for a in range(0, T - 1, _CHUNK):
         b = min(a + _CHUNK, T - 1)
         sub = scratch[: b - a]
-        sub.fill(0.0)
         w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, sub, Dth, Dbg, g)
         finish_rows(sub, a, b)
     sub = scratch[:1]

@@ -48,7 +48,7 @@ def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
     return _build_problem(samples, q0, p, pr), st, p
 
 
-@pytest.mark.parametrize("priors,chunk", [(False, 4096), (True, 4096), (True, 2)])
+@pytest.mark.parametrize("priors,chunk", [(False, 4096), (True, 4096), (True, 2), (False, 4)])
 def test_assembly_matches_previous_implementation(priors: bool, chunk: int,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """H and g assembled in the band equal the old per-term block assembly (all of H: so no
