@@ -551,23 +551,45 @@ class NormalEquations:
         return H[np.ix_(perm, perm)]
 
 
-def _band_view(panel: np.ndarray, d0: int, p_col: int, n: int) -> np.ndarray:
-    """(n, 3, 3) view ``V`` of the band with ``V[t, j, i] = H[row p_col + j + d0 + i - j...]``:
-    entry (i, j) of a 3 x 3 sub-block whose (0, 0) lies in band ``d0`` at solver column
-    ``p_col`` of sample t lands in band ``d0 + i - j`` of column ``p_col + j``; so ``V`` is
-    the sub-block *transposed* (axes: column j, row i). Only for blocks with
-    ``1 <= d0 - 2`` and ``d0 + 2 <= KD`` (no entry outside the band)."""
-    w = KD + 1
-    base = panel[:n].reshape(n, BLOCK * w)[:, p_col * w + d0:]
-    st = panel.strides[0], (w - 1) * panel.strides[2], panel.strides[2]
-    return np.lib.stride_tricks.as_strided(base, shape=(n, 3, 3), strides=st, writeable=True)
+def _compact_layout() -> tuple[dict[str, int], int, np.ndarray]:
+    """Columns of the per-sample compact rows the assembly writes (contiguous, ``_NC`` wide)
+    and the gather index turning a row into the sample's band row:
+    ``panel[t].reshape(-1) = compact[t, _GATHER]`` (column 0 is zero: the structural zeros).
+
+    3 x 3 segments hold either the H sub-block row-major (``"n"``) or its transpose (``"t"``,
+    as the batched products produce them): ``bgth`` H[bg_t, th_t] (t), ``thth`` H[th_t+1, th_t]
+    (t), ``thbg`` H[th_t+1, bg_t] (t), ``vth`` H[v_t+1, th_t] (n), ``thv`` H[th_t, v_t] (t),
+    ``Dth`` / ``Dbg`` the diagonal blocks (n, lower triangle used); scalars ``dv``, ``Ovv``,
+    ``Obb`` of H[v_t, v_t], H[v_t+1, v_t], H[bg_t+1, bg_t] (times I)."""
+    blocks = [("bgth", "t", _PBG - _PTH, _PTH), ("thth", "t", BLOCK, _PTH),
+              ("thbg", "t", BLOCK + _PTH - _PBG, _PBG), ("vth", "n", BLOCK + _PV - _PTH, _PTH),
+              ("thv", "t", _PTH - _PV, _PV), ("Dth", "n", 0, _PTH), ("Dbg", "n", 0, _PBG)]
+    scalars = [("dv", 0, _PV), ("Ovv", BLOCK, _PV), ("Obb", BLOCK, _PBG)]
+    off: dict[str, int] = {}
+    k = 1
+    idx = np.zeros((BLOCK, KD + 1), dtype=np.intp)
+    for name, orient, d0, p_col in blocks:
+        off[name] = k
+        for i in range(3):
+            for j in range(3):
+                if d0 == 0 and i < j:
+                    continue  # upper triangle of a diagonal block: not stored
+                idx[p_col + j, d0 + i - j] = k + (3 * j + i if orient == "t" else 3 * i + j)
+        k += 9
+    for name, d, p_col in scalars:
+        off[name] = k
+        idx[p_col:p_col + 3, d] = k
+        k += 1
+    return off, k, idx.reshape(-1)
 
 
-def _put_lower(panel: np.ndarray, block: np.ndarray, p: int) -> None:
-    """Write the lower triangle of diagonal sub-blocks ``block`` (T, 3, 3) at solver
-    positions p..p+2 (band ``i - j`` of column ``p + j``)."""
-    for j in range(3):
-        panel[:, p + j, 0:3 - j] = block[:, j:, j]
+_OFF, _NC, _GATHER = _compact_layout()
+
+
+def _seg(compact: np.ndarray, name: str) -> np.ndarray:
+    """(n, 3, 3) view of a 3 x 3 segment of the compact rows."""
+    o = _OFF[name]
+    return compact[:, o:o + 9].reshape(-1, 3, 3)
 
 
 #: steps per chunk of the assembly (its temporaries stay in the CPU caches)
@@ -578,11 +600,10 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
                     q: np.ndarray, a: int, b: int, sub: np.ndarray, Dth: np.ndarray,
                     Dbg: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Add the motion and velocity residuals of steps ``a..b-1`` (t -> t+1): their blocks off
-    the diagonal go into ``sub`` (the band rows of samples a..b-1, zeroed), the diagonal ones
+    the diagonal go into ``sub`` (the compact rows of samples a..b-1), the diagonal ones
     into ``Dth`` / ``Dbg`` (T, 3, 3), the gradient into ``g``. Returns the velocity
     residuals' IRLS information (b - a,)."""
     sl = slice(a, b)
-    n = b - a
     # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
     # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
     r_m, phi = res["motion"][sl], res["phi"][sl]
@@ -595,9 +616,9 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
     J0T, JbT = np.swapaxes(J0, 1, 2), np.swapaxes(Jb, 1, 2)
     # blocks off the diagonal, through band views V = H[row, col]^T = J_col^T w J_row
     # (J_th_t = -J0)
-    np.negative(np.matmul(J0T, wJb), out=_band_view(sub, _PBG - _PTH, _PTH, n))  # H[bg, th]
-    np.negative(np.matmul(J0T, wJ1), out=_band_view(sub, BLOCK, _PTH, n))  # H[th', th]
-    np.copyto(_band_view(sub, BLOCK + _PTH - _PBG, _PBG, n), np.matmul(JbT, wJ1))  # H[th', bg]
+    np.negative(np.matmul(J0T, wJb), out=_seg(sub, "bgth"))  # H[bg_t, th_t]^T
+    np.negative(np.matmul(J0T, wJ1), out=_seg(sub, "thth"))  # H[th_t+1, th_t]^T
+    np.matmul(JbT, wJ1, out=_seg(sub, "thbg"))  # H[th_t+1, bg_t]^T
     Dth[a:b] += np.matmul(J0T, wJ0)
     Dth[a + 1:b + 1] += np.matmul(np.swapaxes(J1, 1, 2), wJ1)
     Dbg[a:b] += np.matmul(JbT, wJb)
@@ -613,8 +634,8 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
     s = pb.tau[sl] * G0
     wA = np.matmul(_qmat(q[sl]), pb.acc_hat[sl])
     wA *= (s * w_v)[:, None, None]
-    np.copyto(_band_view(sub, BLOCK + _PV - _PTH, _PTH, n), np.swapaxes(wA, 1, 2))  # H[v',th]
-    np.negative(wA, out=_band_view(sub, _PTH - _PV, _PV, n))  # H[th_t, v_t] = -w A^T
+    np.copyto(_seg(sub, "vth"), wA)  # H[v_t+1, th_t] = w A
+    np.negative(wA, out=_seg(sub, "thv"))  # H[th_t, v_t]^T = -w A
     Dth[a:b] += pb.acc_cross2[sl] * (w_v * s * s)[:, None, None]
     wr_v = w_v[:, None] * r_v
     g[a:b, _TH] += np.einsum("tki,tk->ti", wA, r_v)
@@ -630,11 +651,12 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
 
     The band's memory is ``panel[t, p, d] = band[d, 9 t + p]`` (the Fortran-ordered
     (KD + 1, 9 T) band LAPACK reads). It is filled a chunk of samples at a time: every
-    sub-block of the chunk is computed at once (batched 3 x 3 products) and written through
-    strided views of a small zeroed scratch that stays in the CPU caches, which is then copied
-    to the chunk's rows (each written once, in order). ``res`` are the residuals of ``st`` if
-    already computed (the line search's); ``work`` an optional (T, 9, KD + 1) array to hold
-    the band (overwritten; reusing one saves a fresh 0.9 KB-per-sample allocation)."""
+    sub-block of the chunk is computed at once (batched 3 x 3 products) into compact
+    per-sample rows (:func:`_compact_layout`) that stay in the CPU caches, and one gather per
+    chunk turns them into the chunk's band rows (each written once, in order). ``res`` are
+    the residuals of ``st`` if already computed (the line search's); ``work`` an optional
+    (T, 9, KD + 1) array to hold the band (overwritten; reusing one saves a fresh
+    0.9 KB-per-sample allocation)."""
     T = st.quat.shape[0]
     res = _residuals(pb, st) if res is None else res
     panel = np.empty((T, BLOCK, KD + 1)) if work is None else work
@@ -664,28 +686,30 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
     w_b[:-1] = pb.w_bg_walk
 
     def finish_rows(sub: np.ndarray, a: int, b: int) -> None:
-        """Diagonal blocks and scalar couplings of samples a..b-1 (complete by now)."""
-        _put_lower(sub, Dth[a:b], _PTH)
-        _put_lower(sub, Dbg[a:b], _PBG)
-        dv = pb.w_vprior[a:b] + w_v[a:b]
+        """Diagonal blocks and scalar couplings of samples a..b-1 (complete by now), then
+        the compact rows gathered into the band rows."""
+        n = b - a
+        _seg(sub, "Dth")[:] = Dth[a:b]
+        _seg(sub, "Dbg")[:] = Dbg[a:b]
+        dv = sub[:, _OFF["dv"]]
+        np.add(pb.w_vprior[a:b], w_v[a:b], out=dv)  # H[v_t, v_t] = dv I
         dv[1:] += w_v[a:b - 1]
         if a > 0:
             dv[0] += w_v[a - 1]
-        sub[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
-        sub[:, _PV:_PV + 3, BLOCK] = -w_v[a:b, None]  # H[v_t+1, v_t] = -w I
-        sub[:, _PBG:_PBG + 3, BLOCK] = -w_b[a:b, None]  # H[bg_t+1, bg_t]
-        panel[a:b] = sub
+        np.negative(w_v[a:b], out=sub[:, _OFF["Ovv"]])  # H[v_t+1, v_t] = -w I
+        np.negative(w_b[a:b], out=sub[:, _OFF["Obb"]])  # H[bg_t+1, bg_t]
+        np.take(sub, _GATHER, axis=1, out=panel[a:b].reshape(n, BLOCK * (KD + 1)),
+                mode="clip")
 
-    # every chunk assigns the same band positions (each once), so the structural zeros of the
-    # scratch stay zero from its allocation on
-    scratch = np.zeros((min(_CHUNK, T), BLOCK, KD + 1))
+    # compact rows of a chunk (column 0 stays zero: the band's structural zeros)
+    scratch = np.zeros((min(_CHUNK, T), _NC))
     for a in range(0, T - 1, _CHUNK):
         b = min(a + _CHUNK, T - 1)
         sub = scratch[: b - a]
         w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, sub, Dth, Dbg, g)
         finish_rows(sub, a, b)
     sub = scratch[:1]
-    sub.fill(0.0)
+    sub.fill(0.0)  # the last sample has no step: no blocks off the diagonal
     finish_rows(sub, T - 1, T)
 
     # gradient of the priors and the bias walk
