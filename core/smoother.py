@@ -70,7 +70,7 @@ from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
 from core.estimate_types import EstimateOptions, EstimateResult
-from core.so3 import hat, jacobians_inv, right_jacobian, right_jacobian_inv
+from core.so3 import exp_inv_and_right_jacobian, hat, jacobians_inv, right_jacobian_inv
 
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
 G0 = 9.80665
@@ -608,8 +608,9 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
     # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
     r_m, phi = res["motion"][sl], res["phi"][sl]
     J1, jl_inv = jacobians_inv(r_m)
-    J0 = np.matmul(jl_inv, _qmat(_qexp(-phi)))  # = -dr/dth_t
-    Jb = np.matmul(jl_inv, right_jacobian(phi))
+    e_inv, jr = exp_inv_and_right_jacobian(phi)
+    J0 = np.matmul(jl_inv, e_inv)  # = -dr/dth_t
+    Jb = np.matmul(jl_inv, jr)
     Jb *= pb.tau[sl, None, None]
     wm = pb.w_motion[sl, None, None]
     wJ0, wJb, wJ1 = J0 * wm, Jb * wm, J1 * wm

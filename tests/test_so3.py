@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from core import quaternion as quat
-from core.so3 import hat, left_jacobian_inv, right_jacobian, right_jacobian_inv
+from core.so3 import (
+    exp_inv_and_right_jacobian,
+    exp_matrix,
+    hat,
+    jacobians_inv,
+    left_jacobian_inv,
+    right_jacobian,
+    right_jacobian_inv,
+)
 
 
 def _exp(phi: np.ndarray) -> np.ndarray:
@@ -69,3 +77,16 @@ def test_batched_shapes_and_series_branch_continuity() -> None:
         a, b = np.array([0.99e-4, 0.0, 0.0]), np.array([1.01e-4, 0.0, 0.0])
         np.testing.assert_allclose(f(a), f(b), atol=1e-5)
         np.testing.assert_allclose(f(a)[1, 2] / a[0], f(b)[1, 2] / b[0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("phi", PHIS)
+def test_exp_matrix_and_the_fused_helpers(phi: np.ndarray) -> None:
+    np.testing.assert_allclose(exp_matrix(phi), quat.to_matrix(_exp(phi)), atol=1e-14)
+    e_inv, jr = exp_inv_and_right_jacobian(phi[None])
+    np.testing.assert_allclose(e_inv[0], quat.to_matrix(_exp(phi)).T, atol=1e-14)
+    np.testing.assert_allclose(jr[0], right_jacobian(phi), atol=1e-15)
+    jr_inv, jl_inv = jacobians_inv(phi[None])
+    np.testing.assert_allclose(jr_inv[0], right_jacobian_inv(phi), atol=1e-15)
+    np.testing.assert_allclose(jl_inv[0], left_jacobian_inv(phi), atol=1e-15)
+    np.testing.assert_allclose(jl_inv[0], right_jacobian_inv(phi) @ exp_matrix(phi).T,
+                               atol=1e-12)
