@@ -614,14 +614,16 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
     Jb *= pb.tau[sl, None, None]
     wm = pb.w_motion[sl, None, None]
     wJ0, wJb, wJ1 = J0 * wm, Jb * wm, J1 * wm
-    J0T, JbT = np.swapaxes(J0, 1, 2), np.swapaxes(Jb, 1, 2)
+    # contiguous transposes: numpy's batched matmul takes a slow path (3-4x) on a swapaxes view
+    J0T = np.ascontiguousarray(np.swapaxes(J0, 1, 2))
+    JbT = np.ascontiguousarray(np.swapaxes(Jb, 1, 2))
     # blocks off the diagonal, through band views V = H[row, col]^T = J_col^T w J_row
     # (J_th_t = -J0)
     np.negative(np.matmul(J0T, wJb), out=_seg(sub, "bgth"))  # H[bg_t, th_t]^T
     np.negative(np.matmul(J0T, wJ1), out=_seg(sub, "thth"))  # H[th_t+1, th_t]^T
     np.matmul(JbT, wJ1, out=_seg(sub, "thbg"))  # H[th_t+1, bg_t]^T
     Dth[a:b] += np.matmul(J0T, wJ0)
-    Dth[a + 1:b + 1] += np.matmul(np.swapaxes(J1, 1, 2), wJ1)
+    Dth[a + 1:b + 1] += np.matmul(jl_inv, wJ1)  # Jr^-1(r)^T = Jl^-1(r)
     Dbg[a:b] += np.matmul(JbT, wJb)
     g[a:b, _TH] -= np.einsum("tki,tk->ti", wJ0, r_m)
     g[a + 1:b + 1, _TH] += np.einsum("tki,tk->ti", wJ1, r_m)
