@@ -271,25 +271,6 @@ def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _qconj(q: np.ndarray) -> np.ndarray:
-    out = -q
-    out[:, 0] = q[:, 0]
-    return out
-
-
-def _qexp(phi: np.ndarray) -> np.ndarray:
-    """Unit quaternions (N, 4) of rotation vectors ``phi`` (N, 3), rad."""
-    th2 = np.einsum("ij,ij->i", phi, phi)
-    small = th2 < 1e-12
-    th = np.sqrt(th2)
-    half = 0.5 * th
-    k = np.where(small, 0.5 - th2 / 48.0, np.sin(half) / np.where(small, 1.0, th))
-    out = np.empty((phi.shape[0], 4))
-    out[:, 0] = np.cos(half)
-    out[:, 1:] = phi * k[:, None]
-    return out
-
-
 def _qlog(q: np.ndarray) -> np.ndarray:
     """Rotation vectors (N, 3), rad, angle in [0, pi], of unit quaternions (N, 4)."""
     w = q[:, 0]
@@ -302,13 +283,6 @@ def _qlog(q: np.ndarray) -> np.ndarray:
     ws = np.where(small, w, 1.0)
     ratio = np.where(small, 2.0 / ws - 2.0 * n2 / (3.0 * ws**3), 2.0 * np.arctan2(n, w) / n)
     return v * (ratio * sign)[:, None]
-
-
-def _qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors (N, 3) by unit quaternions (N, 4): ``q v q^-1``."""
-    u = q[:, 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + q[:, :1] * t + np.cross(u, t)
 
 
 def _qmat(q: np.ndarray) -> np.ndarray:
@@ -726,10 +700,22 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
 
 
 def _retract(st: SmootherState, dx: np.ndarray, step: float) -> SmootherState:
-    q = _qmul(st.quat, _qexp(step * dx[:, _TH]))
-    q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
+    """``q <- q o Exp(step dtheta)`` (normalised), ``v``, ``bg`` += step d(.); component-major."""
+    pw, px, py, pz = np.ascontiguousarray(st.quat.T)
+    d = np.ascontiguousarray(dx[:, _TH].T) * step
+    th2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    k = np.where(small, 0.5 - th2 / 48.0, np.sin(0.5 * th) / np.where(small, 1.0, th))
+    rw, rx, ry, rz = np.cos(0.5 * th), d[0] * k, d[1] * k, d[2] * k
+    q = np.empty((4, pw.shape[0]))
+    q[0] = pw * rw - px * rx - py * ry - pz * rz
+    q[1] = pw * rx + px * rw + py * rz - pz * ry
+    q[2] = pw * ry - px * rz + py * rw + pz * rx
+    q[3] = pw * rz + px * ry - py * rx + pz * rw
+    q /= np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     return SmootherState(
-        quat=q,
+        quat=np.ascontiguousarray(q.T),
         velocity=st.velocity + step * dx[:, _V],
         gyro_bias=st.gyro_bias + step * dx[:, _BG],
     )
