@@ -154,25 +154,11 @@ def render_camera_frames(
         noise_scale: optional (K,) factors on ``noise_std`` (e.g. > 1 for a dim stretch where
             the webcam raises its sensor gain).
     """
-    R = np.asarray(R, dtype=np.float64)
-    if R.ndim != 3 or R.shape[1:] != (3, 3):
-        raise DataError("rotations", f"expected (K, 3, 3), got {R.shape}")
+    R, exposure_R = _check_rotations(R, exposure_R)
     k = R.shape[0]
-    if exposure_R is not None:
-        if len(exposure_R) != k:
-            raise DataError("exposure_R", f"expected {k} arrays, got {len(exposure_R)}")
-        exposure_R = [np.asarray(e, dtype=np.float64) for e in exposure_R]
-        for e in exposure_R:
-            if e.ndim != 3 or e.shape[1:] != (3, 3) or e.shape[0] < 1:
-                raise DataError("exposure_R", f"expected (S, 3, 3) with S >= 1, got {e.shape}")
-    per_frame = {}
-    for name, arr in (("gain", gain), ("defocus_px", defocus_px), ("contrast", contrast),
-                      ("noise_scale", noise_scale)):
-        if arr is not None:
-            a = np.asarray(arr, dtype=np.float64).reshape(-1)
-            if a.shape != (k,) or not np.all(np.isfinite(a)) or np.any(a < 0):
-                raise DataError(name, f"expected ({k},) finite values >= 0, got {a.shape}")
-            per_frame[name] = a
+    per_frame = _check_per_frame(
+        k, gain=gain, defocus_px=defocus_px, contrast=contrast, noise_scale=noise_scale
+    )
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(
         0 if rng is None else rng)
     rend = _Renderer(world_rgb, camera)
@@ -182,19 +168,61 @@ def render_camera_frames(
     elif out.shape != shape or out.dtype != np.uint8:
         raise DataError("out", f"expected {shape} uint8, got {out.shape} {out.dtype}")
     gains = exposure_gains(k, gen, exposure_jitter) if exposure_jitter > 0 else np.ones(k)
-    size = int(np.prod(shape[1:]))
     # Gaussian noise: a pool of 4 frames' worth, read at a random offset per frame (drawing
     # fresh normals per frame would cost more than the rendering itself).
+    size = int(np.prod(shape[1:]))
     pool = (gen.standard_normal(4 * size, dtype=np.float32) * np.float32(noise_std)
             if noise_std > 0 else None)
-    # frames are rendered into a contiguous block; a course-layout (h, w, 3, K) target is then
-    # written block-transposed (frame by frame it would touch every cache line of the stack)
+    maker = _FrameMaker(rend, gen, pool, shape[1:])
+    _render_into(out, maker, R, exposure_R, gains, per_frame, progress)
+    return out
+
+
+def _check_rotations(
+    R: np.ndarray, exposure_R: Sequence[np.ndarray] | None
+) -> tuple[np.ndarray, list[np.ndarray] | None]:
+    """``R`` as (K, 3, 3) float64 and ``exposure_R`` as K float64 (S_k, 3, 3) arrays (or None);
+    DataError on other shapes."""
+    R = np.asarray(R, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3):
+        raise DataError("rotations", f"expected (K, 3, 3), got {R.shape}")
+    k = R.shape[0]
+    if exposure_R is None:
+        return R, None
+    if len(exposure_R) != k:
+        raise DataError("exposure_R", f"expected {k} arrays, got {len(exposure_R)}")
+    subs = [np.asarray(e, dtype=np.float64) for e in exposure_R]
+    for e in subs:
+        if e.ndim != 3 or e.shape[1:] != (3, 3) or e.shape[0] < 1:
+            raise DataError("exposure_R", f"expected (S, 3, 3) with S >= 1, got {e.shape}")
+    return R, subs
+
+
+def _check_per_frame(k: int, **arrays: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The given per-frame factors as (K,) float64 arrays by name (None ones left out);
+    DataError unless each is K finite values >= 0."""
+    per_frame = {}
+    for name, arr in arrays.items():
+        if arr is not None:
+            a = np.asarray(arr, dtype=np.float64).reshape(-1)
+            if a.shape != (k,) or not np.all(np.isfinite(a)) or np.any(a < 0):
+                raise DataError(name, f"expected ({k},) finite values >= 0, got {a.shape}")
+            per_frame[name] = a
+    return per_frame
+
+
+def _render_into(
+    out: np.ndarray, maker: _FrameMaker, R: np.ndarray, exposure_R: list[np.ndarray] | None,
+    gains: np.ndarray, per_frame: dict[str, np.ndarray], progress: bool | Iterable,
+) -> None:
+    """Render every frame into ``out`` (K, h, w, 3). Frames are rendered into a contiguous
+    block; a course-layout (h, w, 3, K) target is then written block-transposed (frame by
+    frame it would touch every cache line of the stack)."""
+    k = out.shape[0]
     course = np.moveaxis(out, 0, -1)
     transposed = k > 1 and not out[0].flags.c_contiguous and course.flags.c_contiguous
     block = 64 if transposed else 1
-    blk = np.empty((block, *shape[1:]), dtype=np.uint8)
-    fbuf = np.empty(shape[1:], dtype=np.float32)
-    sub = np.empty(shape[1:], dtype=np.uint8)
+    blk = np.empty((block, *out.shape[1:]), dtype=np.uint8)
     g_extra = per_frame.get("gain")
     sigmas = per_frame.get("defocus_px")
     contr = per_frame.get("contrast")
@@ -210,50 +238,14 @@ def render_camera_frames(
             dst = blk[i - b0] if transposed else out[i]
             if not dst.flags.c_contiguous:
                 dst = blk[0]
-            g = float(gains[i]) * (1.0 if g_extra is None else float(g_extra[i]))
-            subs = None if exposure_R is None else exposure_R[i]
-            blurred = subs is not None and subs.shape[0] > 1
-            sigma = 0.0 if sigmas is None else float(sigmas[i])
-            c = 1.0 if contr is None else float(contr[i])
-            ns = 1.0 if nscale is None else float(nscale[i])
-            if blurred:
-                fbuf.fill(0.0)
-                for Rs in subs:
-                    rend.view(Rs, dst=sub)
-                    cv2.accumulate(sub, fbuf)
-                fbuf *= np.float32(1.0 / subs.shape[0])
-            else:
-                rend.view(R[i] if subs is None else subs[0], dst=dst)
-            if blurred or sigma >= 0.3 or c != 1.0 or ns != 1.0:
-                if not blurred:
-                    fbuf[...] = dst
-                if sigma >= 0.3:
-                    cv2.GaussianBlur(fbuf, (0, 0), sigma, dst=fbuf,
-                                     borderType=cv2.BORDER_REFLECT)
-                if c != 1.0:
-                    mean = fbuf.reshape(-1, 3).mean(axis=0)
-                    fbuf -= mean
-                    fbuf *= np.float32(c)
-                    fbuf += mean
-                fbuf *= np.float32(g)
-                if pool is not None:
-                    off = int(gen.integers(0, 3 * size))
-                    noise = pool[off:off + size].reshape(shape[1:])
-                    if ns == 1.0:
-                        fbuf += noise
-                    else:
-                        fbuf += noise * np.float32(ns)
-                fbuf += 0.5
-                np.clip(fbuf, 0.0, 255.0, out=fbuf)
-                dst[...] = fbuf
-            elif pool is not None or g != 1.0:
-                np.multiply(dst, np.float32(g), out=fbuf, dtype=np.float32)
-                if pool is not None:
-                    off = int(gen.integers(0, 3 * size))
-                    fbuf += pool[off:off + size].reshape(shape[1:])
-                fbuf += 0.5
-                np.clip(fbuf, 0.0, 255.0, out=fbuf)
-                dst[...] = fbuf
+            maker.frame(
+                dst,
+                R[i] if exposure_R is None else exposure_R[i],
+                gain=float(gains[i]) * (1.0 if g_extra is None else float(g_extra[i])),
+                sigma=0.0 if sigmas is None else float(sigmas[i]),
+                contrast=1.0 if contr is None else float(contr[i]),
+                noise_scale=1.0 if nscale is None else float(nscale[i]),
+            )
             if not transposed and dst is not out[i]:
                 out[i] = dst
         if transposed:
@@ -263,4 +255,72 @@ def render_camera_frames(
             bar.update(b1 - b0)
     if bar is not None:
         bar.close()
-    return out
+
+
+class _FrameMaker:
+    """Renders one frame at a time into a given (h, w, 3) uint8 buffer: the view (or the mean
+    of the sub-exposure views), then defocus, contrast, exposure gain and pooled pixel noise."""
+
+    def __init__(
+        self, rend: _Renderer, gen: np.random.Generator, pool: np.ndarray | None,
+        frame_shape: tuple[int, ...],
+    ) -> None:
+        self.rend, self.gen, self.pool = rend, gen, pool
+        self.size = int(np.prod(frame_shape))
+        self.frame_shape = frame_shape
+        self.fbuf = np.empty(frame_shape, dtype=np.float32)
+        self.sub = np.empty(frame_shape, dtype=np.uint8)
+
+    def frame(
+        self, dst: np.ndarray, R: np.ndarray, *, gain: float, sigma: float, contrast: float,
+        noise_scale: float,
+    ) -> None:
+        """Fill ``dst`` with the frame at ``R``: (3, 3) one rotation, or (S, 3, 3) over the
+        exposure (S > 1: motion blur, the mean of the S views)."""
+        fbuf = self.fbuf
+        blurred = R.ndim == 3 and R.shape[0] > 1
+        if blurred:
+            fbuf.fill(0.0)
+            for Rs in R:
+                self.rend.view(Rs, dst=self.sub)
+                cv2.accumulate(self.sub, fbuf)
+            fbuf *= np.float32(1.0 / R.shape[0])
+        else:
+            self.rend.view(R if R.ndim == 2 else R[0], dst=dst)
+        if blurred or sigma >= 0.3 or contrast != 1.0 or noise_scale != 1.0:
+            if not blurred:
+                fbuf[...] = dst
+            self._effects(sigma, contrast)
+            fbuf *= np.float32(gain)
+            self._add_noise(noise_scale)
+        elif self.pool is not None or gain != 1.0:
+            np.multiply(dst, np.float32(gain), out=fbuf, dtype=np.float32)
+            self._add_noise(1.0)
+        else:
+            return
+        fbuf += 0.5
+        np.clip(fbuf, 0.0, 255.0, out=fbuf)
+        dst[...] = fbuf
+
+    def _effects(self, sigma: float, contrast: float) -> None:
+        """Defocus (Gaussian blur of ``sigma`` px, none below 0.3) and contrast loss (blend
+        towards the mean colour) of the float frame buffer."""
+        fbuf = self.fbuf
+        if sigma >= 0.3:
+            cv2.GaussianBlur(fbuf, (0, 0), sigma, dst=fbuf, borderType=cv2.BORDER_REFLECT)
+        if contrast != 1.0:
+            mean = fbuf.reshape(-1, 3).mean(axis=0)
+            fbuf -= mean
+            fbuf *= np.float32(contrast)
+            fbuf += mean
+
+    def _add_noise(self, scale: float) -> None:
+        """Add a random window of the noise pool (times ``scale``) to the float frame buffer."""
+        if self.pool is None:
+            return
+        off = int(self.gen.integers(0, 3 * self.size))
+        noise = self.pool[off:off + self.size].reshape(self.frame_shape)
+        if scale == 1.0:
+            self.fbuf += noise
+        else:
+            self.fbuf += noise * np.float32(scale)
