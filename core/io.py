@@ -573,10 +573,28 @@ def load_broad(path: str | os.PathLike[str]) -> BroadTrial:
         non-finite IMU samples (first bad index), a bad sampling rate, reference quaternions far
         from unit norm. SizeLimitError above the file-size or sample limits.
     """
-    import scipy.io
-
     source = os.fspath(path)
     limits = Limits.from_env()
+    listing = _broad_listing(source, limits)
+    mat = _read_mat(source, [*_BROAD_FIELDS, *(["info"] if "info" in listing else [])])
+    gyr, acc, quat, move = _broad_arrays(source, mat, limits)
+    rate = _broad_rate(source, mat["sampling_rate"])
+    gyro, acc_g, move_f = _broad_imu_values(source, gyr, acc, move)
+    n = gyro.shape[0]
+    ref = _broad_reference(source, quat)
+    ts = np.arange(n, dtype=np.float64) / rate
+    samples = ImuSamples(source=source, ts=ts, gyro=gyro, acc=acc_g, gyro_saturated=None,
+                         static_end=0)
+    return BroadTrial(source=source, samples=samples, ref_quat=ref, movement=move_f != 0,
+                      rate_hz=rate, info=_mat_info_text(mat.get("info")))
+
+
+def _broad_listing(source: str, limits: Limits) -> dict[str, tuple[int, ...]]:
+    """The variables of a MATLAB v5 file by name -> declared shape, read from its headers
+    (``scipy.io.whosmat``) before any data: DataError if it is not a BROAD trial,
+    SizeLimitError if the BROAD fields declare more than the file-size or sample limits."""
+    import scipy.io
+
     kind = file_kind(source)
     if kind == "hdf5":
         raise DataError(source, "MATLAB v7.3 (HDF5) files are not supported; save with -v7")
@@ -598,7 +616,14 @@ def load_broad(path: str | os.PathLike[str]) -> BroadTrial:
     if n_declared > limits.max_imu_samples:
         raise SizeLimitError(source, f"{n_declared} samples, above the limit of "
                              f"{limits.max_imu_samples} (set {MAX_IMU_SAMPLES_ENV})")
-    names = [*_BROAD_FIELDS, *(["info"] if "info" in listing else [])]
+    return listing
+
+
+def _read_mat(source: str, names: list[str]) -> dict[str, Any]:
+    """The named variables of a MATLAB v5 file (``scipy.io.loadmat``); DataError if it cannot
+    be parsed or lacks a BROAD field, SizeLimitError on running out of memory."""
+    import scipy.io
+
     try:
         mat = scipy.io.loadmat(source, variable_names=names)
     except MemoryError:
@@ -609,6 +634,15 @@ def load_broad(path: str | os.PathLike[str]) -> BroadTrial:
     for f in _BROAD_FIELDS:
         if f not in mat:
             raise DataError(source, f"missing field {f}")
+    return mat
+
+
+def _broad_arrays(
+    source: str, mat: dict[str, Any], limits: Limits
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The BROAD arrays ``imu_gyr`` (N, 3), ``imu_acc`` (N, 3), ``opt_quat`` (N, 4) and
+    ``movement`` (N, 1) or (N,), numeric and of matching shapes (DataError otherwise; N within
+    the sample limit)."""
     gyr = _numeric(source, "imu_gyr", mat["imu_gyr"])
     if gyr.ndim != 2 or gyr.shape[1] != 3:
         raise DataError(source, f"imu_gyr has shape {gyr.shape}; expected (N, 3)")
@@ -623,22 +657,42 @@ def load_broad(path: str | os.PathLike[str]) -> BroadTrial:
     move = _numeric(source, "movement", mat["movement"], kinds="biuf")
     if move.size != n or (move.ndim == 2 and min(move.shape) != 1) or move.ndim > 2:
         raise DataError(source, f"movement has shape {move.shape}; expected ({n}, 1)")
-    rate_arr = _numeric(source, "sampling_rate", mat["sampling_rate"])
-    rate = float(rate_arr.ravel()[0]) if rate_arr.size == 1 else float("nan")
-    if not (np.isfinite(rate) and rate > 0):
-        values = [_plain(v) for v in rate_arr.ravel()[:4]]
-        shown = ", ".join(map(repr, values)) + (", ..." if rate_arr.size > 4 else "")
-        shown = _short(ValueError(f"[{shown}]"), 60)
-        raise DataError(source, f"sampling_rate must be one positive number, got {shown}")
+    return gyr, acc, quat, move
+
+
+def _broad_imu_values(
+    source: str, gyr: np.ndarray, acc: np.ndarray, move: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gyro (N, 3) rad/s, accelerometer (N, 3) in g (m/s^2 / :data:`BROAD_GRAVITY`) and
+    movement (N,) as float64, all finite (DataError naming the field and the first bad sample
+    otherwise)."""
     gyro = np.asarray(gyr, dtype=np.float64)
     acc_g = np.asarray(acc, dtype=np.float64) / BROAD_GRAVITY
     for name, arr in (("imu_gyr", gyro), ("imu_acc", acc_g)):
         row = _first_nonfinite_row(arr)
         if row is not None:
             raise DataError(source, f"{name} is not finite (NaN or inf) at sample {row}")
-    move_f = np.asarray(move, dtype=np.float64).reshape(n)
+    move_f = np.asarray(move, dtype=np.float64).reshape(gyro.shape[0])
     if not np.isfinite(move_f).all():
         raise DataError(source, "movement has NaN / inf values")
+    return gyro, acc_g, move_f
+
+
+def _broad_rate(source: str, value: Any) -> float:
+    """The trial's sampling rate in Hz: one finite positive number, else DataError."""
+    rate_arr = _numeric(source, "sampling_rate", value)
+    rate = float(rate_arr.ravel()[0]) if rate_arr.size == 1 else float("nan")
+    if not (np.isfinite(rate) and rate > 0):
+        values = [_plain(v) for v in rate_arr.ravel()[:4]]
+        shown = ", ".join(map(repr, values)) + (", ..." if rate_arr.size > 4 else "")
+        shown = _short(ValueError(f"[{shown}]"), 60)
+        raise DataError(source, f"sampling_rate must be one positive number, got {shown}")
+    return rate
+
+
+def _broad_reference(source: str, quat: np.ndarray) -> np.ndarray:
+    """(N, 4) reference quaternions (w, x, y, z): rows that are not finite become NaN
+    (dropouts), the others are renormalised; DataError on a row far from unit norm."""
     ref = np.array(quat, dtype=np.float64)
     ok = np.isfinite(ref).all(axis=1)
     ref[~ok] = np.nan
@@ -648,11 +702,7 @@ def load_broad(path: str | os.PathLike[str]) -> BroadTrial:
         raise DataError(source, f"opt_quat row {int(np.flatnonzero(ok)[far[0]])} has norm "
                         f"{norms[far[0]]:.6g}; expected unit quaternions (or NaN dropouts)")
     ref[ok] /= norms[:, None]
-    ts = np.arange(n, dtype=np.float64) / rate
-    samples = ImuSamples(source=source, ts=ts, gyro=gyro, acc=acc_g, gyro_saturated=None,
-                         static_end=0)
-    return BroadTrial(source=source, samples=samples, ref_quat=ref, movement=move_f != 0,
-                      rate_hz=rate, info=_mat_info_text(mat.get("info")))
+    return ref
 
 
 def load_imu_any(path: str | os.PathLike[str]) -> RawImu | BroadTrial:
