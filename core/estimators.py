@@ -95,13 +95,15 @@ def check_samples(samples: ImuSamples) -> None:
     ts = ts.astype(np.float64)
     bad = ~(np.isfinite(ts) & (np.abs(ts) <= 1e11))
     if bad.any():
-        raise DataError(src, f"timestamp {ts[int(np.argmax(bad))]!r} at sample "
-                        f"{int(np.argmax(bad))} is not finite seconds (|t| <= 1e11)")
+        k = int(np.argmax(bad))
+        # float(): numpy 2 would print the scalar as np.float64(...)
+        raise DataError(src, f"timestamp {float(ts[k])!r} at sample {k} is not finite seconds "
+                        f"(|t| <= 1e11)")
     step = np.diff(ts)
     if not np.all(step > 0):
         k = int(np.argmax(~(step > 0))) + 1
         raise DataError(src, f"timestamps not strictly increasing at sample {k} "
-                        f"({ts[k]!r} after {ts[k - 1]!r})")
+                        f"({float(ts[k])!r} after {float(ts[k - 1])!r})")
 
 
 def estimate(
@@ -267,7 +269,9 @@ register(EstimatorSpec(
 
 
 # --------------------------------------------------------------------------------------------
-# Issue 5: the second-order smoother (the project's best estimator) and the comparators.
+# The second-order smoother (the default method and the project's best estimator) and the
+# comparators (third-party baselines): registered here too so that the CLI, `compare` and the
+# app see one list; their code is imported lazily inside the run functions.
 
 
 def _run_smoother(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
