@@ -14,7 +14,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,11 @@ from app.cli.camera_args import (
 )
 from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
+
+if TYPE_CHECKING:
+    from core.data import BroadTrial
+    from core.estimate_types import EstimateResult
+    from core.evaluation import VsViconMetrics
 
 HEADING_NOTE = (
     "6-D estimator (gyro + accelerometer): heading has no reference, so heading and total "
@@ -249,23 +254,7 @@ def run(args: argparse.Namespace) -> int:
     from core.initial import initial_orientation
 
     t_start = time.perf_counter()
-    for name in ("iters",):
-        v = getattr(args, name)
-        if v is not None and v < 0:
-            raise DataError(f"--{name}", f"must be >= 0, got {v}")
-    if args.learning_rate is not None and not (math.isfinite(args.learning_rate)
-                                                and args.learning_rate > 0):
-        raise DataError("--learning-rate", f"must be a positive number, got {args.learning_rate}")
-    if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
-        raise DataError("--tol", f"must be >= 0, got {args.tol}")
-    fixed_offset = _parse_clock_offset(args.clock_offset)
-    check_camera_model_args(args)
-    if args.with_camera and not args.synthetic:
-        raise DataError("--with-camera", "applies to --synthetic only; give --cam FILE")
-    if args.with_camera and args.cam is not None:
-        raise DataError("--with-camera", "the synthetic rig renders its own camera; drop --cam")
-    _check_outputs(args)
-
+    fixed_offset = _check_args(args)
     inp = _load(args)
     samples = inp.samples
     q0 = initial_orientation(samples)
@@ -280,61 +269,18 @@ def run(args: argparse.Namespace) -> int:
         res, refinement = _refine(args, inp, q0, res)
     integ = imu_only if args.method == "integrate" else estimate(samples, "integrate", q0=q0)
 
-    report: dict[str, Any] = {
-        "input": inp.source,
-        "method": res.method,
-        "n_samples": len(samples),
-        "iterations": res.iterations,
-        "final_cost": res.final_cost,
-        "cost_history": res.cost_history,
-        "term_history": res.term_history,
-        "compile_seconds": res.compile_seconds,
-        "optimize_seconds": res.optimize_seconds,
-        "estimate_seconds": res.seconds,
-        "method_info": res.info,
-        "q0": q0,
-        "calibration": inp.calibration,
-        "yaw_note": YAW_NOTE,
-    }
-
+    report = _base_report(inp, res, q0)
     vic_metrics = integ_metrics = None
     if inp.vicon is not None:
-        try:
-            est_off = ev.estimate_clock_offset(res.ts, samples.gyro, inp.vicon)
-        except DataError:
-            est_off = math.nan
-        offset = est_off if fixed_offset is None else fixed_offset
-        if not math.isfinite(offset):
-            offset = 0.0
-        vic_metrics = ev.evaluate_vicon(res.ts, res.quat, inp.vicon, clock_offset=offset)
-        integ_metrics = ev.evaluate_vicon(integ.ts, integ.quat, inp.vicon, clock_offset=offset)
-        report.update(
-            mae_deg=vic_metrics.mae_deg,
-            rmse_deg=vic_metrics.rmse_deg,
-            geodesic_mean_deg=vic_metrics.geodesic_mean_deg,
-            vicon=vic_metrics.to_dict() | {"source": inp.vicon.source,
-                                           "n_dropped_at_load": inp.vicon.n_dropped},
-            clock_offset_estimate_s=est_off,
-            clock_offset_applied_s=offset,
-            integration_vs_vicon=integ_metrics.to_dict(),
+        vic_metrics, integ_metrics = _add_vicon_report(
+            report, inp, res, integ, imu_only if refinement is not None else None, fixed_offset
         )
-        if refinement is not None:
-            report["imu_only_vs_vicon"] = ev.evaluate_vicon(
-                imu_only.ts, imu_only.quat, inp.vicon, clock_offset=offset).to_dict()
     if refinement is not None:
         report["camera"] = inp.camera.source
         report["camera_refinement"] = refinement.report()
-
     broad = None
     if inp.broad is not None:
-        trial = inp.broad
-        broad = ev.broad_errors(res.quat, trial.ref_quat, trial.movement)
-        broad_int = ev.broad_errors(integ.quat, trial.ref_quat, trial.movement)
-        report.update(
-            inclination_rmse_deg=broad["inclination_rmse_deg"],
-            broad=broad | {"note": HEADING_NOTE, "rate_hz": trial.rate_hz},
-            integration_broad=broad_int,
-        )
+        broad = _add_broad_report(report, inp.broad, res, integ)
 
     report["warnings"] = _warnings(inp, res)
     grav = ev.gravity_consistency(samples, res.quat)
@@ -357,6 +303,100 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(_summary(report, inp, vic_metrics, integ_metrics, broad, grav, smooth))
     return 0
+
+
+def _check_args(args: argparse.Namespace) -> float | None:
+    """Refuse bad option values and outputs before anything is loaded (DataError naming the
+    option); returns the fixed ``--clock-offset`` in seconds, or None (estimate it)."""
+    for name in ("iters",):
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            raise DataError(f"--{name}", f"must be >= 0, got {v}")
+    if args.learning_rate is not None and not (math.isfinite(args.learning_rate)
+                                                and args.learning_rate > 0):
+        raise DataError("--learning-rate", f"must be a positive number, got {args.learning_rate}")
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
+        raise DataError("--tol", f"must be >= 0, got {args.tol}")
+    fixed_offset = _parse_clock_offset(args.clock_offset)
+    check_camera_model_args(args)
+    if args.with_camera and not args.synthetic:
+        raise DataError("--with-camera", "applies to --synthetic only; give --cam FILE")
+    if args.with_camera and args.cam is not None:
+        raise DataError("--with-camera", "the synthetic rig renders its own camera; drop --cam")
+    _check_outputs(args)
+    return fixed_offset
+
+
+def _base_report(inp: Inputs, res: EstimateResult, q0: np.ndarray) -> dict[str, Any]:
+    """The report's first keys: the input, the method and its run, ``q0``, the calibration."""
+    return {
+        "input": inp.source,
+        "method": res.method,
+        "n_samples": len(inp.samples),
+        "iterations": res.iterations,
+        "final_cost": res.final_cost,
+        "cost_history": res.cost_history,
+        "term_history": res.term_history,
+        "compile_seconds": res.compile_seconds,
+        "optimize_seconds": res.optimize_seconds,
+        "estimate_seconds": res.seconds,
+        "method_info": res.info,
+        "q0": q0,
+        "calibration": inp.calibration,
+        "yaw_note": YAW_NOTE,
+    }
+
+
+def _add_vicon_report(
+    report: dict[str, Any], inp: Inputs, res: EstimateResult, integ: EstimateResult,
+    imu_only: EstimateResult | None, fixed_offset: float | None,
+) -> tuple[VsViconMetrics, VsViconMetrics]:
+    """Add the metrics against VICON to ``report`` (the estimate, plain integration and, with a
+    camera refinement, the IMU-only estimate ``imu_only``) at the clock offset given or
+    estimated by rate correlation (0 if neither); returns the estimate's and integration's
+    :class:`VsViconMetrics`."""
+    from core import evaluation as ev
+
+    try:
+        est_off = ev.estimate_clock_offset(res.ts, inp.samples.gyro, inp.vicon)
+    except DataError:
+        est_off = math.nan
+    offset = est_off if fixed_offset is None else fixed_offset
+    if not math.isfinite(offset):
+        offset = 0.0
+    vic_metrics = ev.evaluate_vicon(res.ts, res.quat, inp.vicon, clock_offset=offset)
+    integ_metrics = ev.evaluate_vicon(integ.ts, integ.quat, inp.vicon, clock_offset=offset)
+    report.update(
+        mae_deg=vic_metrics.mae_deg,
+        rmse_deg=vic_metrics.rmse_deg,
+        geodesic_mean_deg=vic_metrics.geodesic_mean_deg,
+        vicon=vic_metrics.to_dict() | {"source": inp.vicon.source,
+                                       "n_dropped_at_load": inp.vicon.n_dropped},
+        clock_offset_estimate_s=est_off,
+        clock_offset_applied_s=offset,
+        integration_vs_vicon=integ_metrics.to_dict(),
+    )
+    if imu_only is not None:
+        report["imu_only_vs_vicon"] = ev.evaluate_vicon(
+            imu_only.ts, imu_only.quat, inp.vicon, clock_offset=offset).to_dict()
+    return vic_metrics, integ_metrics
+
+
+def _add_broad_report(
+    report: dict[str, Any], trial: BroadTrial, res: EstimateResult, integ: EstimateResult
+) -> dict[str, Any]:
+    """Add the errors against a BROAD trial's reference (estimate and plain integration) to
+    ``report``; returns the estimate's."""
+    from core import evaluation as ev
+
+    broad = ev.broad_errors(res.quat, trial.ref_quat, trial.movement)
+    broad_int = ev.broad_errors(integ.quat, trial.ref_quat, trial.movement)
+    report.update(
+        inclination_rmse_deg=broad["inclination_rmse_deg"],
+        broad=broad | {"note": HEADING_NOTE, "rate_hz": trial.rate_hz},
+        integration_broad=broad_int,
+    )
+    return broad
 
 
 def _write_plots(args: argparse.Namespace, inp: Inputs, res: Any, integ: Any,
