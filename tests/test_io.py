@@ -486,7 +486,7 @@ def test_atomic_write_disk_full_leaves_nothing(
         os.write(fd, bytes(data)[:3])  # a partial write, then the disk is full
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(io, "_write_all", full)
+    monkeypatch.setattr(io._outputs, "_write_all", full)
     path = tmp_path / "out.npz"
     with pytest.raises(DataError) as err:
         io.atomic_write_bytes(path, b"0123456789")
@@ -508,7 +508,7 @@ def test_atomic_write_read_only_directory(tmp_path: Path, monkeypatch: pytest.Mo
             def refuse(*_a: object, **_k: object) -> None:
                 raise PermissionError(errno.EACCES, os.strerror(errno.EACCES))
 
-            monkeypatch.setattr(io.tempfile, "mkstemp", refuse)
+            monkeypatch.setattr(io._outputs.tempfile, "mkstemp", refuse)
         with pytest.raises(DataError) as err:
             io.atomic_write_bytes(ro / "x.png", b"data")
         assert str(err.value).startswith(f"{ro / 'x.png'}: cannot write: ")
@@ -522,13 +522,13 @@ def test_atomic_write_no_overwrite_is_race_free(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     path = tmp_path / "out.bin"
-    real = io._write_all
+    real = io._outputs._write_all
 
     def racing(fd: int, data: bytes) -> None:
         path.write_bytes(b"other writer")  # appears after the existence check
         real(fd, data)
 
-    monkeypatch.setattr(io, "_write_all", racing)
+    monkeypatch.setattr(io._outputs, "_write_all", racing)
     with pytest.raises(OutputExistsError):
         io.atomic_write_bytes(path, b"mine")
     assert path.read_bytes() == b"other writer"
@@ -539,7 +539,7 @@ def test_atomic_write_without_hard_links(tmp_path: Path, monkeypatch: pytest.Mon
     def no_link(*_a: object) -> None:
         raise OSError(errno.EPERM, "links not supported")
 
-    monkeypatch.setattr(io.os, "link", no_link)
+    monkeypatch.setattr(io._outputs.os, "link", no_link)
     io.atomic_write_bytes(tmp_path / "a", b"x")
     assert (tmp_path / "a").read_bytes() == b"x"
     with pytest.raises(OutputExistsError):

@@ -429,7 +429,7 @@ def test_export_never_overwrites_and_failed_writes_leave_nothing(
             return real_write(fd, bytes(buf)[: max(1, len(buf) // 2)])
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(core_io.os, "write", full_disk)
+    monkeypatch.setattr(core_io._outputs.os, "write", full_disk)
     with pytest.raises(DataError, match="no space left on device"):
         state.export_panorama("pano-full.png")
     monkeypatch.undo()
@@ -440,7 +440,7 @@ def test_export_never_overwrites_and_failed_writes_leave_nothing(
     def read_only(*_a: Any, **_k: Any) -> Any:
         raise OSError(errno.EROFS, os.strerror(errno.EROFS))
 
-    monkeypatch.setattr(core_io.tempfile, "mkstemp", read_only)
+    monkeypatch.setattr(core_io._outputs.tempfile, "mkstemp", read_only)
     with pytest.raises(DataError, match="(?i)read-only"):
         state.export_panorama("pano-ro.png")
     monkeypatch.undo()
@@ -480,7 +480,7 @@ def test_export_button_over_the_wire_downloads_and_reports_failures(
             assert (export_dir / "wire-0.png").read_bytes() == png
             # disk full during the write
             monkeypatch.setattr(state, "export_filename", lambda: "wire-full.png")
-            monkeypatch.setattr(core_io.os, "write", lambda fd, b: (_ for _ in ()).throw(
+            monkeypatch.setattr(core_io._outputs.os, "write", lambda fd, b: (_ for _ in ()).throw(
                 OSError(errno.ENOSPC, "No space left on device")))
             t0 = time.monotonic()
             await c.click("Export panorama PNG")
