@@ -1,8 +1,10 @@
 """The package layout stays navigable: imports go downwards and the calibration stays small.
 
 Reads the source with ``ast`` (nothing is imported). The import graph of ``core`` and ``app``
-must have no circle except the one still being untangled (estimators <-> smoother); every
-function of ``core/calibration/`` stays within 80 lines and every module within 350.
+must have no circle except the one still being untangled (estimators <-> smoother); no
+function in ``core`` or ``app`` is over 80 lines and no module over 700, except the few listed
+below that other work is still splitting; the split packages (``core/calibration/``,
+``core/synthetic/``, ``core/io/``) keep every module within 350 lines.
 """
 
 from __future__ import annotations
@@ -13,6 +15,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 #: import circles not yet broken (strongly connected groups of modules)
 KNOWN_CIRCLES = [{"core.estimators", "core.smoother"}]
+#: functions over 80 lines not yet split (path:name); may only shrink
+KNOWN_LONG_FUNCTIONS = {
+    "core/vision/calib.py:estimate_calibration",
+    "core/vision/fusion.py:fuse_frame_rotations",
+}
+#: modules over 700 lines not yet split; may only shrink
+KNOWN_LARGE_MODULES = {"core/safe_pickle.py", "core/smoother.py"}
+#: packages whose modules stay within 350 lines
+SPLIT_PACKAGES = ("core/calibration", "core/synthetic", "core/io")
 
 
 def _modules() -> dict[str, Path]:
@@ -73,11 +84,32 @@ def test_no_import_circles_beyond_the_known_one():
     assert [c for c in circles if c not in KNOWN_CIRCLES] == []
 
 
-def test_calibration_modules_and_functions_stay_small():
-    for p in sorted((ROOT / "core" / "calibration").glob("*.py")):
-        src = p.read_text()
-        assert src.count("\n") <= 350, p.name
-        for node in ast.walk(ast.parse(src)):
-            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
-                length = (node.end_lineno or node.lineno) - node.lineno + 1
-                assert length <= 80, f"{p.name}:{node.name} has {length} lines"
+def _function_lengths(path: Path) -> dict[str, int]:
+    lengths = {}
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            length = (node.end_lineno or node.lineno) - node.lineno + 1
+            lengths[node.name] = max(length, lengths.get(node.name, 0))
+    return lengths
+
+
+def test_no_function_over_80_lines_beyond_the_known_ones():
+    long = set()
+    for p in _modules().values():
+        rel = p.relative_to(ROOT).as_posix()
+        long |= {f"{rel}:{name}" for name, n in _function_lengths(p).items() if n > 80}
+    assert sorted(long - KNOWN_LONG_FUNCTIONS) == []
+
+
+def test_no_module_over_700_lines_beyond_the_known_ones():
+    large = {p.relative_to(ROOT).as_posix() for p in _modules().values()
+             if p.read_text().count("\n") > 700}
+    assert sorted(large - KNOWN_LARGE_MODULES) == []
+
+
+def test_split_packages_keep_their_modules_small():
+    for pkg in SPLIT_PACKAGES:
+        files = sorted((ROOT / pkg).glob("*.py"))
+        assert len(files) > 2, pkg
+        for p in files:
+            assert p.read_text().count("\n") <= 350, f"{pkg}/{p.name}"
