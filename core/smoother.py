@@ -40,12 +40,14 @@ one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
   the heading, so the gauge prior above is dropped when they are given. They are unary (one
   sample each), so they add to diagonal blocks only.
 
-Every residual links at most two neighbouring samples, so the Gauss-Newton normal equations
-are block tridiagonal: they are stored in LAPACK lower banded form (``9 T`` rows, bandwidth
-``2 n - 1 = 17``) and solved by a banded Cholesky factorisation
-(:func:`scipy.linalg.cholesky_banded` / :func:`scipy.linalg.cho_solve_banded`), O(T) time and
-memory per iteration. The near-constant bias is a slow random walk instead of single global
-variables, which keeps the matrix banded (no arrowhead / Schur complement needed).
+Every residual links at most two neighbouring samples (the priors one), so the Gauss-Newton
+matrix is block tridiagonal. With the unknowns of a sample ordered (velocity, orientation,
+bias) for the solver its non-zeros lie within ``KD = 11`` of the diagonal; it is assembled
+straight into LAPACK's lower band storage (:class:`NormalEquations`) and solved by a banded
+Cholesky factorisation (``dpbtrf`` / ``dpbtrs``): O(T KD^2) time, O(T) memory per
+iteration (see ``docs/estimation.md`` for the design and the measured alternatives). The
+near-constant bias is a slow random walk instead of single global variables, which keeps
+the matrix banded (no arrowhead / Schur complement needed).
 
 Initialisation: plain gyro integration (:func:`core.integration.integrate`) from ``q_0`` (the
 caller's, usually :func:`core.initial.initial_orientation`: tilt from the accelerometer over
@@ -68,7 +70,7 @@ from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
 from core.estimate_types import EstimateOptions, EstimateResult
-from core.so3 import hat, left_jacobian_inv, right_jacobian, right_jacobian_inv
+from core.so3 import hat, jacobians_inv, right_jacobian, right_jacobian_inv
 
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
 G0 = 9.80665
@@ -167,12 +169,14 @@ class OrientationPriors:
     right perturbation of the sample's orientation) whitened by ``sigma_rad`` and under a Huber
     loss with threshold ``huber_k`` on the whitened norm. When priors are given, the smoother
     drops its heading-gauge prior on sample 0 (the priors fix the heading). A prior touches
-    one sample only, so the normal equations stay block tridiagonal.
+    one sample only, so the normal equations stay block tridiagonal. (With ``M = 0`` the
+    gauge prior stays: nothing else would fix the heading.)
 
     Attributes:
         index: (M,) int, IMU sample indices, ``0 <= index < T``; need not be unique.
-        quat: (M, 4) target orientations, wxyz body -> world.
-        sigma_rad: (M,) or (M, 3) standard deviation of the body-frame tangent error, rad.
+        quat: (M, 4) target orientations, wxyz body -> world (any norm > 0; normalised).
+        sigma_rad: (M,) or (M, 3) standard deviation of the body-frame tangent error, rad
+            (a single number is used for all).
         huber_k: Huber threshold on the whitened residual norm. Default 3.
     """
 
@@ -199,10 +203,12 @@ class OrientationPriors:
         if np.any(nq < 1e-12):
             raise DataError(src, "quat has a zero row")
         sig = np.asarray(self.sigma_rad, dtype=np.float64)
+        if sig.ndim == 0:
+            sig = np.full(m, float(sig))
         if sig.shape == (m,):
             sig = np.repeat(sig[:, None], 3, axis=1)
         if sig.shape != (m, 3) or not (np.isfinite(sig).all() and np.all(sig > 0)):
-            raise DataError(src, f"sigma_rad must be ({m},) or ({m}, 3) positive numbers, "
+            raise DataError(src, f"sigma_rad must be a number, ({m},) or ({m}, 3) positive, "
                             f"got {np.shape(self.sigma_rad)}")
         k = float(self.huber_k)
         if not (np.isfinite(k) and k > 0):
@@ -344,6 +350,7 @@ class _Problem:
     prior_info: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) 1/rad^2
     prior_k: float = 3.0
     acc_hat: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (T-1,) [a]x
+    acc_soa: np.ndarray = field(default_factory=lambda: np.zeros((3, 0)))  # acc.T, contiguous
     acc_cross2: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # [a]x^T [a]x
 
 
@@ -374,7 +381,7 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
     extra: dict[str, object] = {}
     if priors is not None:
         idx, q_target, info = priors.checked(T)
-        extra = {"use_gauge": False, "prior_index": idx,
+        extra = {"use_gauge": idx.size == 0, "prior_index": idx,
                  "prior_quat_inv": quat.conjugate(q_target), "prior_info": info,
                  "prior_k": float(priors.huber_k)}
     acc = np.asarray(samples.acc[:-1], dtype=np.float64)
@@ -383,6 +390,7 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
         acc_cross2[:, k, k] += np.sum(acc * acc, -1)
     return _Problem(
         acc_hat=hat(acc),
+        acc_soa=np.ascontiguousarray(acc.T),
         acc_cross2=acc_cross2,
         tau=tau,
         gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
@@ -397,16 +405,58 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
     )
 
 
+def _conj_mul(a: tuple, b: tuple) -> tuple:
+    """``conj(a) o b`` of component-major quaternions (tuples of four (N,) arrays)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw + ax * bx + ay * by + az * bz,
+            aw * bx - ax * bw - ay * bz + az * by,
+            aw * by + ax * bz - ay * bw - az * bx,
+            aw * bz - ax * by + ay * bx - az * bw)
+
+
+def _log_soa(w: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotation vectors (3, N), rad, angle in [0, pi], of unit quaternions (w (N,), v (3, N))."""
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    n2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    small = n2 < 1e-12
+    n = np.sqrt(np.where(small, 1.0, n2))
+    ws = np.where(small, w, 1.0)
+    ratio = np.where(small, 2.0 / ws - 2.0 * n2 / (3.0 * ws**3), 2.0 * np.arctan2(n, w) / n)
+    return v * (ratio * sign)
+
+
 def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
-    """Unwhitened residuals of the current state (and the step rotation vectors ``phi``)."""
+    """Unwhitened residuals of the current state (and the step rotation vectors ``phi``), each
+    (T-1, 3) (priors (M, 3)). Computed component-major (contiguous rows) and laid out once."""
     q = st.quat
+    qc = np.ascontiguousarray(q.T)  # (4, T)
+    a = tuple(qc[k, :-1] for k in range(4))
+    b = tuple(qc[k, 1:] for k in range(4))
+    rel = _conj_mul(a, b)  # q_t^-1 q_{t+1}
     phi = pb.tau[:, None] * (pb.gyro - st.gyro_bias[:-1])
-    rel = _qmul(_qconj(q[:-1]), q[1:])
-    r_m = _qlog(_qmul(_qconj(_qexp(phi)), rel))
-    a_world = _qrot(q[:-1], pb.acc)
-    r_v = st.velocity[1:] - st.velocity[:-1] - pb.tau[:, None] * G0 * (a_world - _E3)
+    phT = np.ascontiguousarray(phi.T)
+    th2 = phT[0] * phT[0] + phT[1] * phT[1] + phT[2] * phT[2]
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    k = np.where(small, 0.5 - th2 / 48.0, np.sin(0.5 * th) / np.where(small, 1.0, th))
+    E = (np.cos(0.5 * th), phT[0] * k, phT[1] * k, phT[2] * k)
+    m = _conj_mul(E, rel)  # Exp(phi)^-1 q_t^-1 q_{t+1}
+    r_m = _log_soa(m[0], np.stack(m[1:]))
+    # R_t a_t = a + 2 w (u x a) + 2 u x (u x a), u = vec(q_t)
+    acc = pb.acc_soa
+    w0, ux, uy, uz = a
+    tx = 2.0 * (uy * acc[2] - uz * acc[1])
+    ty = 2.0 * (uz * acc[0] - ux * acc[2])
+    tz = 2.0 * (ux * acc[1] - uy * acc[0])
+    aw = np.empty_like(acc)
+    aw[0] = acc[0] + w0 * tx + (uy * tz - uz * ty)
+    aw[1] = acc[1] + w0 * ty + (uz * tx - ux * tz)
+    aw[2] = acc[2] - 1.0 + w0 * tz + (ux * ty - uy * tx)  # minus e3
+    r_v = st.velocity[1:] - st.velocity[:-1] - (pb.tau * G0)[:, None] * aw.T
     return {
-        "motion": r_m,
+        "motion": np.ascontiguousarray(r_m.T),
         "phi": phi,
         "vel": r_v,
         "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
@@ -433,10 +483,11 @@ def _sq(a: np.ndarray) -> np.ndarray:
 def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float:
     """Robust cost (sum of squared whitened residuals / 2, Huber on velocity and priors)."""
     r = _residuals(pb, st) if res is None else res
-    c = 0.5 * np.dot(pb.w_motion, _sq(r["motion"]))
+    # einsum, not np.dot: OpenBLAS threads a 57k-long ddot, which costs ms on a busy machine
+    c = 0.5 * np.einsum("i,ij,ij->", pb.w_motion, r["motion"], r["motion"])
     c += np.sum(_huber_cost(pb.w_vel * _sq(r["vel"]), p.huber_k))
-    c += 0.5 * np.dot(pb.w_vprior, _sq(st.velocity))
-    c += 0.5 * np.dot(pb.w_bg_walk, _sq(r["bg_walk"]))
+    c += 0.5 * np.einsum("i,ij,ij->", pb.w_vprior, st.velocity, st.velocity)
+    c += 0.5 * np.einsum("i,ij,ij->", pb.w_bg_walk, r["bg_walk"], r["bg_walk"])
     c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
     if pb.prior_index.size:
         c += np.sum(_huber_cost(np.sum(pb.prior_info * r["prior"] ** 2, -1), pb.prior_k))
@@ -524,22 +575,21 @@ _CHUNK = 4096
 
 
 def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
-                    q: np.ndarray, a: int, b: int, panel: np.ndarray, Dth: np.ndarray,
+                    q: np.ndarray, a: int, b: int, sub: np.ndarray, Dth: np.ndarray,
                     Dbg: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Add the motion and velocity residuals of steps ``a..b-1`` (t -> t+1): their blocks off
-    the diagonal go straight into ``panel``, the diagonal ones into ``Dth`` / ``Dbg`` (T, 3, 3),
-    the gradient into ``g``. Returns the velocity residuals' IRLS information (b - a,)."""
+    the diagonal go into ``sub`` (the band rows of samples a..b-1, zeroed), the diagonal ones
+    into ``Dth`` / ``Dbg`` (T, 3, 3), the gradient into ``g``. Returns the velocity
+    residuals' IRLS information (b - a,)."""
     sl = slice(a, b)
     n = b - a
-    sub = panel[a:b]
     # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
     # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
     r_m, phi = res["motion"][sl], res["phi"][sl]
-    jl_inv = left_jacobian_inv(r_m)
+    J1, jl_inv = jacobians_inv(r_m)
     J0 = np.matmul(jl_inv, _qmat(_qexp(-phi)))  # = -dr/dth_t
     Jb = np.matmul(jl_inv, right_jacobian(phi))
     Jb *= pb.tau[sl, None, None]
-    J1 = right_jacobian_inv(r_m)
     wm = pb.w_motion[sl, None, None]
     wJ0, wJb, wJ1 = J0 * wm, Jb * wm, J1 * wm
     J0T, JbT = np.swapaxes(J0, 1, 2), np.swapaxes(Jb, 1, 2)
@@ -574,24 +624,25 @@ def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
 
 
 def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
-                      res: dict[str, np.ndarray] | None = None) -> NormalEquations:
+                      res: dict[str, np.ndarray] | None = None,
+                      work: np.ndarray | None = None) -> NormalEquations:
     """Assemble the Gauss-Newton system at ``st`` straight into the banded layout.
 
-    Every sub-block is computed for a chunk of samples at once (batched 3 x 3 products) and
-    written through a strided view of the band (``panel[t, p, d] = band[d, 9 t + p]``, the
-    memory of the Fortran-ordered band). ``res`` are the residuals of ``st`` if already
-    computed (the line search's)."""
+    The band's memory is ``panel[t, p, d] = band[d, 9 t + p]`` (the Fortran-ordered
+    (KD + 1, 9 T) band LAPACK reads). It is filled a chunk of samples at a time: every
+    sub-block of the chunk is computed at once (batched 3 x 3 products) and written through
+    strided views of a small zeroed scratch that stays in the CPU caches, which is then copied
+    to the chunk's rows (each written once, in order). ``res`` are the residuals of ``st`` if
+    already computed (the line search's); ``work`` an optional (T, 9, KD + 1) array to hold
+    the band (overwritten; reusing one saves a fresh 0.9 KB-per-sample allocation)."""
     T = st.quat.shape[0]
     res = _residuals(pb, st) if res is None else res
-    panel = np.zeros((T, BLOCK, KD + 1))
+    panel = np.empty((T, BLOCK, KD + 1)) if work is None else work
     Dth = np.zeros((T, 3, 3))
     Dbg = np.zeros((T, 3, 3))
     g = np.zeros((T, BLOCK))
-    w_v = np.empty(T - 1)
-    for a in range(0, T - 1, _CHUNK):
-        b = min(a + _CHUNK, T - 1)
-        w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, panel, Dth, Dbg, g)
 
+    # unary terms: heading gauge, absolute-orientation priors, bias prior; bias walk diagonal
     if pb.use_gauge:  # heading gauge on sample 0
         u = pb.yaw_axis0
         Dth[0] += np.outer(u, u) / p.yaw_prior_std**2
@@ -608,14 +659,33 @@ def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
     walk[0] += 1.0 / p.gyro_bias_std**2  # prior on the initial bias
     for k in range(3):
         Dbg[:, k, k] += walk
-    _put_lower(panel, Dth, _PTH)
-    _put_lower(panel, Dbg, _PBG)
-    dv = pb.w_vprior.copy()
-    dv[:-1] += w_v
-    dv[1:] += w_v
-    panel[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
-    panel[:-1, _PV:_PV + 3, BLOCK] = -w_v[:, None]  # H[v_t+1, v_t] = -w I
-    panel[:-1, _PBG:_PBG + 3, BLOCK] = -pb.w_bg_walk[:, None]  # H[bg_t+1, bg_t]
+    w_v = np.zeros(T)  # IRLS information of the velocity residual of step t (0 at T-1)
+    w_b = np.zeros(T)
+    w_b[:-1] = pb.w_bg_walk
+
+    def finish_rows(sub: np.ndarray, a: int, b: int) -> None:
+        """Diagonal blocks and scalar couplings of samples a..b-1 (complete by now)."""
+        _put_lower(sub, Dth[a:b], _PTH)
+        _put_lower(sub, Dbg[a:b], _PBG)
+        dv = pb.w_vprior[a:b] + w_v[a:b]
+        dv[1:] += w_v[a:b - 1]
+        if a > 0:
+            dv[0] += w_v[a - 1]
+        sub[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
+        sub[:, _PV:_PV + 3, BLOCK] = -w_v[a:b, None]  # H[v_t+1, v_t] = -w I
+        sub[:, _PBG:_PBG + 3, BLOCK] = -w_b[a:b, None]  # H[bg_t+1, bg_t]
+        panel[a:b] = sub
+
+    scratch = np.empty((min(_CHUNK, T), BLOCK, KD + 1))
+    for a in range(0, T - 1, _CHUNK):
+        b = min(a + _CHUNK, T - 1)
+        sub = scratch[: b - a]
+        sub.fill(0.0)
+        w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, sub, Dth, Dbg, g)
+        finish_rows(sub, a, b)
+    sub = scratch[:1]
+    sub.fill(0.0)
+    finish_rows(sub, T - 1, T)
 
     # gradient of the priors and the bias walk
     g[:, _V] += pb.w_vprior[:, None] * st.velocity
@@ -675,6 +745,7 @@ class Smoother:
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self._res = _residuals(self._pb, self.state)  # residuals of self.state
+        self._work: np.ndarray | None = None  # band storage, reused by every iteration
         self.cost_history: list[float] = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
@@ -690,7 +761,9 @@ class Smoother:
         """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
         p = self.params
         t0 = time.perf_counter()
-        ne = _normal_equations(self._pb, self.state, p, self._res)
+        if self._work is None:
+            self._work = np.empty((self.state.quat.shape[0], BLOCK, KD + 1))
+        ne = _normal_equations(self._pb, self.state, p, self._res, self._work)
         t1 = time.perf_counter()
         try:
             dx = ne.solve(-ne.grad, overwrite=True)
@@ -777,5 +850,6 @@ def run_estimator(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
         iterations=sm.iterations, final_cost=float(hist[-1]), cost_history=hist,
         optimize_seconds=seconds,
         info={"params": dataclasses.asdict(params), "converged": bool(sm.converged),
-              "gyro_bias_mean_rad_s": [float(x) for x in sm.state.gyro_bias.mean(axis=0)]},
+              "gyro_bias_mean_rad_s": [float(x) for x in sm.state.gyro_bias.mean(axis=0)],
+              "step_seconds": {k: float(v) for k, v in sm.timings.items()}},
     )
