@@ -149,6 +149,7 @@ class OptimizerWorker:
         self._running = False
         self._closed = False
         self._warm = False
+        self._in_call = False  # the worker thread is inside opt.run
         self._learning_rate_changes: list[tuple[int, float]] = []
         self._last_publish = 0.0
         self.snapshot = OptimizerSnapshot()
@@ -221,16 +222,19 @@ class OptimizerWorker:
             self._wake.notify_all()
 
     def set_learning_rate(self, learning_rate: float) -> None:
-        """New step size; the optimizer uses it from its next call (no recompilation)."""
+        """New step size; the optimizer uses it from its next call (no recompilation).
+
+        It is handed to the optimizer between two calls (at once when none is running), so the
+        iteration recorded in :attr:`OptimizerSnapshot.learning_rate_changes` is exactly the
+        last one made with the old rate.
+        """
         learning_rate = float(learning_rate)
         with self._lock:
             if learning_rate == self._learning_rate:
                 return
             self._learning_rate = learning_rate
-            it = self._opt.iteration if self._opt is not None else self.snapshot.iteration
-            self._learning_rate_changes.append((it, learning_rate))
-            if self._opt is not None:
-                self._opt.set_learning_rate(learning_rate)
+            if not self._in_call:
+                self._apply_learning_rate_locked()
             self._publish_locked()
 
     def set_pace(self, pace: float | None) -> None:
@@ -310,10 +314,13 @@ class OptimizerWorker:
                 n = self.chunk if self._pace is None else max(
                     1, min(self.chunk, round(self._pace * PACE_TICK)))
                 n = min(n, self._remaining)
+                self._apply_learning_rate_locked()  # a change made during the last call
+                self._in_call = True
             try:
                 opt.run(n)
             except Exception as err:
                 with self._lock:
+                    self._in_call = False
                     self._running = False
                     self._publish_locked(status="error", message=f"optimizer: {err}")
                 continue
@@ -337,6 +344,14 @@ class OptimizerWorker:
                     self._publish_locked(status="running", message="running")
                 elif self.snapshot.status == "idle":
                     self._publish_locked(message="ready: press Run")
+
+    def _apply_learning_rate_locked(self) -> None:
+        """Give the optimizer the current rate (between calls) and record where it changed."""
+        opt = self._opt
+        if opt is None or opt.learning_rate == self._learning_rate:
+            return  # an optimizer built later starts with the current rate
+        opt.set_learning_rate(self._learning_rate)
+        self._learning_rate_changes.append((opt.iteration, self._learning_rate))
 
     def _pace_delay_locked(self, iteration: int) -> float:
         """Seconds to wait before the next call so the run keeps to ``pace`` (0: go now)."""
@@ -362,8 +377,10 @@ class OptimizerWorker:
 
     def _after_chunk(self, opt: PGDOptimizer, n: int) -> None:
         with self._lock:
+            self._in_call = False
             if opt is not self._opt:
                 return
+            self._apply_learning_rate_locked()
             self._remaining = max(0, self._remaining - n)
             rate = self._rate_locked(opt.iteration)
             ending = (self._remaining == 0 or not self._running or opt.diverged

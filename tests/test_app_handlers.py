@@ -111,6 +111,7 @@ def test_learning_rate_change_during_a_run_is_recorded(state):
     state.run_optimizer(100_000, 0.01)  # far more than needed: Pause ends it
     wait_for(lambda: state.snapshot.iteration >= 30, 120.0, "30 iterations")
     state.set_learning_rate(0.02)
+    wait_for(lambda: state.snapshot.learning_rate_changes, 10, "the change to be applied")
     changed_at = state.snapshot.learning_rate_changes[-1][0]
     assert state.snapshot.status == "running"
     wait_for(lambda: state.snapshot.iteration >= changed_at + 30, 60.0, "30 more iterations")
@@ -123,8 +124,9 @@ def test_learning_rate_change_during_a_run_is_recorded(state):
     lrs = {r.iteration: r.learning_rate for r in snap.history[1:]}  # record 0: initial cost
     assert lrs[its[1]] == pytest.approx(0.01)
     assert lrs[its[-1]] == pytest.approx(0.02)
-    # it took effect at the next chunk, not retroactively
+    # it took effect at the next chunk, not retroactively, and the change is recorded exactly
     assert all(lr == pytest.approx(0.01) for it, lr in lrs.items() if it <= changed_at)
+    assert all(lr == pytest.approx(0.02) for it, lr in lrs.items() if it > changed_at)
     # the estimate moved away from plain integration and is finite
     assert np.isfinite(state.estimate).all()
     assert not np.allclose(state.estimate, state.dataset.integration)

@@ -157,6 +157,7 @@ def test_learning_rate_change_during_a_run_is_recorded(app, page):
     lr.fill("0.02")
     lr.press("Enter")
     wait_for(lambda: st.optimizer.learning_rate == pytest.approx(0.02), 10, "new learning rate")
+    wait_for(lambda: st.optimizer.snapshot.learning_rate_changes, 10, "the change applied")
     changed_at = st.optimizer.snapshot.learning_rate_changes[-1][0]
     wait_for(lambda: st.snapshot.iteration >= changed_at + 30, 60, "30 more iterations")
     button(page, "Pause").click()
