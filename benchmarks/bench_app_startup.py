@@ -104,7 +104,11 @@ def main(argv: list[str] | None = None) -> int:
             pass
         finally:
             proc.terminate()
-            proc.wait(20)
+            try:  # a SIGTERM during the JAX compile waits for it (see optimizer_worker)
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
             browser.close()
     print(f"{root}: load average: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     for name, sec in rows:
