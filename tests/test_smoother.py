@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import smoother_reference as reference
 from motion_fixtures import make_motion, tilt_error_deg
 
 from core import quaternion as quat
@@ -15,66 +16,76 @@ from core.initial import initial_orientation
 from core.integration import integrate
 from core.smoother import (
     BLOCK,
+    KD,
+    OrientationPriors,
     Smoother,
     SmootherParams,
     SmootherState,
     _build_problem,
     _cost,
     _normal_equations,
+    _residuals,
     _retract,
     smooth,
-    solve_block_tridiagonal,
-    to_banded,
 )
 
 
-def _random_block_tridiagonal(rng: np.random.Generator, T: int, n: int):
-    D = rng.normal(size=(T, n, n))
-    D = D @ np.swapaxes(D, 1, 2) + 3 * n * np.eye(n)
-    O = rng.normal(size=(T - 1, n, n))
-    H = np.zeros((T * n, T * n))
-    for t in range(T):
-        H[t * n:(t + 1) * n, t * n:(t + 1) * n] = D[t]
-    for t in range(T - 1):
-        H[(t + 1) * n:(t + 2) * n, t * n:(t + 1) * n] = O[t]
-        H[t * n:(t + 1) * n, (t + 1) * n:(t + 2) * n] = O[t].T
-    return D, O, H
-
-
-def test_banded_solve_matches_dense_solve() -> None:
-    rng = np.random.default_rng(0)
-    D, O, H = _random_block_tridiagonal(rng, T=7, n=BLOCK)
-    g = rng.normal(size=(7, BLOCK))
-    x = solve_block_tridiagonal(D, O, g)
-    np.testing.assert_allclose(x.reshape(-1), np.linalg.solve(H, g.reshape(-1)), rtol=1e-9,
-                               atol=1e-12)
-
-
-def test_banded_storage_is_linear_in_T() -> None:
-    """Structure, not timing: the matrix is stored as (2n, T n) bands (LAPACK lower form)."""
-    rng = np.random.default_rng(1)
-    for T in (3, 30):
-        D, O, H = _random_block_tridiagonal(rng, T=T, n=4)
-        ab = to_banded(D, O)
-        assert ab.shape == (8, 4 * T)
-        for d in range(8):
-            np.testing.assert_allclose(ab[d, : 4 * T - d], np.diagonal(H, offset=-d))
-
-
-def _small_problem(T: int = 6, seed: int = 0):
+def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
     rng = np.random.default_rng(seed)
     ts = np.cumsum(rng.uniform(0.008, 0.012, T))
     samples = ImuSamples("x", ts, rng.normal(0, 1, (T, 3)), rng.normal(0, 1, (T, 3)))
     p = SmootherParams(huber_k=1e9, gyro_delay=0.0)
     q0 = quat.normalize(rng.normal(size=4))
-    st = SmootherState(quat.normalize(rng.normal(size=(T, 4))), rng.normal(size=(T, 3)),
-                       rng.normal(0, 0.1, (T, 3)))
-    return _build_problem(samples, q0, p), st, p
+    q = quat.normalize(rng.normal(size=(T, 4)))
+    st = SmootherState(q, rng.normal(size=(T, 3)), rng.normal(0, 0.1, (T, 3)))
+    pr = None
+    if priors:
+        # repeated index 2, per-axis and scalar sigmas, residuals inside and beyond Huber's k
+        index = np.array([0, 2, 2, T - 1])
+        near = quat.multiply(q[index], quat.from_rotvec(rng.normal(0, 0.05, (4, 3))))
+        sigma = np.array([[0.1, 0.2, 0.3], [0.5, 0.5, 0.5], [0.01, 0.02, 0.01], [0.2, 0.2, 0.1]])
+        pr = OrientationPriors(index=index, quat=near, sigma_rad=sigma, huber_k=2.0)
+    return _build_problem(samples, q0, p, pr), st, p
 
 
-def test_gradient_matches_finite_differences() -> None:
-    pb, st, p = _small_problem()
-    _, _, g = _normal_equations(pb, st, p)
+@pytest.mark.parametrize("priors,chunk", [(False, 4096), (True, 4096), (True, 2)])
+def test_assembly_matches_previous_implementation(priors: bool, chunk: int,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """H and g assembled in the band equal the old per-term block assembly (all of H: so no
+    entry lies outside the band of width KD in the solver order), also across chunks."""
+    import core.smoother
+
+    monkeypatch.setattr(core.smoother, "_CHUNK", chunk)
+    pb, st, p = _small_problem(T=7, priors=priors)
+    p = dataclasses.replace(p, huber_k=1.0)  # some velocity residuals beyond Huber's k
+    ne = _normal_equations(pb, st, p)
+    D, O, g = reference.normal_equations(pb, st, p)
+    H = reference.dense(D, O)
+    assert ne.band.shape == (KD + 1, 7 * BLOCK)
+    np.testing.assert_allclose(ne.dense(), H, rtol=0, atol=1e-13 * np.abs(H).max())
+    np.testing.assert_allclose(ne.grad, g, rtol=0, atol=1e-13 * np.abs(g).max())
+    assert _cost(pb, st, p) == pytest.approx(reference.cost(pb, st, p), rel=1e-13)
+
+
+def test_banded_solve_matches_dense_solve() -> None:
+    pb, st, p = _small_problem(T=9, priors=True)
+    ne = _normal_equations(pb, st, p)
+    H = ne.dense()
+    rhs = np.random.default_rng(3).normal(size=(9, BLOCK))
+    x = ne.solve(rhs)
+    np.testing.assert_allclose(H @ x.reshape(-1), rhs.reshape(-1), rtol=0,
+                               atol=1e-8 * np.abs(rhs).max())
+    x_ref = reference.solve_block_tridiagonal(*reference.normal_equations(pb, st, p)[:2], rhs)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-6, atol=1e-9 * np.abs(x_ref).max())
+
+
+@pytest.mark.parametrize("priors", [False, True])
+def test_gradient_matches_finite_differences(priors: bool) -> None:
+    pb, st, p = _small_problem(priors=priors)
+    if priors:  # both Huber branches are exercised
+        z = np.sqrt(np.sum(pb.prior_info * _residuals(pb, st)["prior"] ** 2, -1))
+        assert (z < pb.prior_k).any() and (z > pb.prior_k).any(), z
+    g = _normal_equations(pb, st, p).grad
     T = st.quat.shape[0]
     num = np.zeros((T, BLOCK))
     h = 1e-6
@@ -87,35 +98,118 @@ def test_gradient_matches_finite_differences() -> None:
     np.testing.assert_allclose(g, num, rtol=1e-5, atol=1e-6 * np.abs(g).max())
 
 
-def test_gauss_newton_matrix_matches_hessian_at_zero_residual() -> None:
+@pytest.mark.parametrize("priors", [False, True])
+def test_gauss_newton_matrix_matches_hessian_at_zero_residual(priors: bool) -> None:
     """With noise-free data at the truth the residuals vanish and J^T W J is the Hessian."""
     m = make_motion(duration=0.05, rate_hz=100.0, seed=3, gyro_noise=0.0, acc_noise=0.0,
                     static_seconds=0.0, amplitude=1.0)
     s = m.samples
     p = SmootherParams(gyro_timing="start", gyro_delay=0.0, velocity_std=1e6)
-    pb = _build_problem(s, m.truth[0], p)
+    pr = None
+    if priors:
+        index = np.array([1, 3, 3])
+        pr = OrientationPriors(index, m.truth[index], np.array([0.01, 0.02, 0.05]))
+    pb = _build_problem(s, m.truth[0], p, pr)
     T = len(s)
     # true velocity: integrate the exact world acceleration used by the residual
     v = np.zeros((T, 3))
     a_w = quat.rotate(m.truth[:-1], s.acc[:-1])
     v[1:] = np.cumsum(np.diff(s.ts)[:, None] * 9.80665 * (a_w - [0, 0, 1]), axis=0)
     st = SmootherState(m.truth.copy(), v, np.zeros((T, 3)))
-    D, O, g = _normal_equations(pb, st, p)
-    H = np.zeros((T * BLOCK, T * BLOCK))
-    ab = to_banded(D, O)
-    for d in range(2 * BLOCK):
-        idx = np.arange(T * BLOCK - d)
-        H[idx + d, idx] = ab[d, : T * BLOCK - d]
-        H[idx, idx + d] = ab[d, : T * BLOCK - d]
+    H = _normal_equations(pb, st, p).dense()
     h = 1e-5
     num = np.zeros_like(H)
     for j in range(T * BLOCK):
         dx = np.zeros(T * BLOCK)
         dx[j] = h
-        gp = _normal_equations(pb, _retract(st, dx.reshape(T, BLOCK), 1.0), p)[2]
-        gm = _normal_equations(pb, _retract(st, -dx.reshape(T, BLOCK), 1.0), p)[2]
+        gp = _normal_equations(pb, _retract(st, dx.reshape(T, BLOCK), 1.0), p).grad
+        gm = _normal_equations(pb, _retract(st, -dx.reshape(T, BLOCK), 1.0), p).grad
         num[:, j] = (gp - gm).reshape(-1) / (2 * h)
     np.testing.assert_allclose(H, num, rtol=1e-4, atol=1e-4 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("with_priors", [False, True])
+def test_same_result_as_previous_solver_on_synthetic_rig(with_priors: bool) -> None:
+    """The banded rewrite reproduces the old solve (issue 12: < 1e-6 rad)."""
+    from core.calibration import calibrate
+    from core.synthetic import make_rig
+
+    rig = make_rig(seed=3, duration_s=20.0, with_camera=False)
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    q0 = initial_orientation(samples)
+    pr = None
+    if with_priors:
+        index = np.arange(0, len(samples), 400)
+        pr = OrientationPriors(index, integrate(samples, q0)[index], np.full(index.size, 0.05))
+    new = Smoother(samples, q0, priors=pr).run()
+    old = reference.reference_smooth(samples, q0, priors=pr)
+    assert new.iterations >= 2
+    assert np.max(quat.angle_between(new.quat, old)) < 1e-6
+
+
+def _yaw_error_deg(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """|heading difference| (rotation about world z of est vs truth), degrees."""
+    d = quat.multiply(est, quat.conjugate(truth))  # world-frame difference
+    return np.degrees(np.abs(np.angle(np.exp(1j * 2 * np.arctan2(d[:, 3], d[:, 0])))))
+
+
+def _drifting_motion():
+    """Noisy motion whose heading drifts under integration (uncompensated z bias)."""
+    return make_motion(duration=20.0, rate_hz=100.0, seed=2, gyro_noise=0.01, acc_noise=0.01,
+                       gyro_bias=(0.0, 0.0, 0.03), amplitude=1.5)
+
+
+def test_priors_pull_heading_onto_targets() -> None:
+    m = _drifting_motion()
+    s, T = m.samples, len(m.samples)
+    q0 = initial_orientation(s)
+    free = smooth(s, q0, gyro_delay=0.0).quat
+    index = np.linspace(0, T - 1, 5).astype(int)
+    pr = OrientationPriors(index, m.truth[index], np.full(5, 0.01))
+    res = Smoother(s, q0, SmootherParams(gyro_delay=0.0), priors=pr).run()
+    e_free, e_pr = _yaw_error_deg(free, m.truth), _yaw_error_deg(res.quat, m.truth)
+    assert e_free[index].max() > 5.0, e_free[index]  # the heading has drifted without priors
+    assert e_pr[index].max() < 1.0, e_pr[index]  # the targets hold it
+    assert e_pr.mean() < 0.2 * e_free.mean(), (e_pr.mean(), e_free.mean())
+    assert np.mean(tilt_error_deg(res.quat, m.truth)) < 0.5
+
+
+def test_outlier_prior_is_down_weighted_by_huber() -> None:
+    """A 60-degree wrong heading among good priors: the quadratic loss follows it (and bends
+    its neighbours); the Huber loss caps its pull, so the error there stays a fraction."""
+    m = _drifting_motion()
+    s, T = m.samples, len(m.samples)
+    q0 = initial_orientation(s)
+    n, bad = 21, 10
+    index = np.linspace(0, T - 1, n).astype(int)
+    target = m.truth[index].copy()
+    target[bad] = quat.multiply(quat.from_rotvec(np.array([0.0, 0.0, np.radians(60.0)])),
+                                target[bad])
+    p = SmootherParams(gyro_delay=0.0)
+    at_bad, at_good = {}, {}
+    for k in (3.0, 1e9):  # Huber vs (effectively) quadratic
+        pr = OrientationPriors(index, target, np.full(n, 0.02), huber_k=k)
+        e = _yaw_error_deg(Smoother(s, q0, p, priors=pr).run().quat, m.truth)
+        at_bad[k], at_good[k] = e[index[bad]], np.delete(e[index], bad).max()
+    assert at_bad[1e9] > 20.0, at_bad  # the quadratic prior follows the outlier
+    assert at_bad[3.0] < 0.25 * at_bad[1e9], at_bad
+    assert at_good[3.0] < 2.0 and at_good[3.0] < 0.5 * at_good[1e9], at_good
+
+
+def test_priors_validation() -> None:
+    m = make_motion(duration=2.0, rate_hz=100.0, seed=1)
+    s, T = m.samples, len(m.samples)
+    q0 = initial_orientation(s)
+    ok = dict(index=np.array([0, 5]), quat=m.truth[[0, 5]], sigma_rad=np.array([0.1, 0.1]))
+    for change in ({"index": np.array([0, T])}, {"index": np.array([0.0, 5.0])},
+                   {"quat": m.truth[[0]]}, {"sigma_rad": np.array([0.1, 0.0])},
+                   {"sigma_rad": np.ones((2, 2))}, {"huber_k": -1.0}):
+        with pytest.raises(DataError):
+            Smoother(s, q0, priors=OrientationPriors(**{**ok, **change}))
+    # no priors at all: the heading gauge stays, so the system is still positive definite
+    empty = OrientationPriors(np.zeros(0, int), np.zeros((0, 4)), np.zeros(0))
+    res = Smoother(s, q0, priors=empty).run()
+    np.testing.assert_allclose(res.quat, Smoother(s, q0).run().quat, atol=1e-12)
 
 
 def _pgd_tilt(samples: ImuSamples, truth: np.ndarray) -> float:
