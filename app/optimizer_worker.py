@@ -2,7 +2,8 @@
 
 The worker owns one optimizer per dataset. It calls ``run(n)`` repeatedly (``n <= chunk``
 iterations, one fused call each) and publishes a snapshot: the trajectory, the cost history
-(:class:`core.optimizer.CostRecord`, one per iteration) and a status line. The GUI never touches
+(:class:`core.cost_history.CostRecord`, one per iteration; bounded and decimated by core
+for long runs) and a status line. The GUI never touches
 the optimizer directly except through ``set_learning_rate`` (thread-safe in core; it takes
 effect at the next call, no recompilation).
 
@@ -15,7 +16,7 @@ A divergent run (non-finite trajectory or cost, or the optimizer's own ``diverge
 the worker and keeps the last finite trajectory as the estimate.
 
 JAX is imported (with :mod:`core.optimizer`) only when the first optimizer is built, in the
-worker thread, so importing this module is cheap.
+worker thread, so importing this module is cheap (:mod:`core.cost_history` has no JAX).
 """
 
 from __future__ import annotations
@@ -32,10 +33,11 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from core.cost_history import CostRecord
 from core.data import ImuSamples
 
 if TYPE_CHECKING:
-    from core.optimizer import CostRecord, PGDOptimizer
+    from core.optimizer import PGDOptimizer
 
 #: Most iterations per fused call: learning-rate changes and Pause act at this granularity.
 DEFAULT_CHUNK = 10
