@@ -2,7 +2,8 @@
 
 The worker owns one optimizer per dataset. It calls ``run(n)`` repeatedly (``n <= chunk``
 iterations, one fused call each) and publishes a snapshot: the trajectory, the cost history
-(:class:`core.optimizer.CostRecord`, one per iteration) and a status line. The GUI never touches
+(:class:`core.cost_history.CostRecord`, one per iteration; bounded and decimated by core
+for long runs) and a status line. The GUI never touches
 the optimizer directly except through ``set_learning_rate`` (thread-safe in core; it takes
 effect at the next call, no recompilation).
 
@@ -15,7 +16,7 @@ A divergent run (non-finite trajectory or cost, or the optimizer's own ``diverge
 the worker and keeps the last finite trajectory as the estimate.
 
 JAX is imported (with :mod:`core.optimizer`) only when the first optimizer is built, in the
-worker thread, so importing this module is cheap.
+worker thread, so importing this module is cheap (:mod:`core.cost_history` has no JAX).
 """
 
 from __future__ import annotations
@@ -32,10 +33,11 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
+from core.cost_history import CostRecord
 from core.data import ImuSamples
 
 if TYPE_CHECKING:
-    from core.optimizer import CostRecord, PGDOptimizer
+    from core.optimizer import PGDOptimizer
 
 #: Most iterations per fused call: learning-rate changes and Pause act at this granularity.
 DEFAULT_CHUNK = 10
@@ -149,6 +151,7 @@ class OptimizerWorker:
         self._running = False
         self._closed = False
         self._warm = False
+        self._in_call = False  # the worker thread is inside opt.run
         self._learning_rate_changes: list[tuple[int, float]] = []
         self._last_publish = 0.0
         self.snapshot = OptimizerSnapshot()
@@ -221,16 +224,19 @@ class OptimizerWorker:
             self._wake.notify_all()
 
     def set_learning_rate(self, learning_rate: float) -> None:
-        """New step size; the optimizer uses it from its next call (no recompilation)."""
+        """New step size; the optimizer uses it from its next call (no recompilation).
+
+        It is handed to the optimizer between two calls (at once when none is running), so the
+        iteration recorded in :attr:`OptimizerSnapshot.learning_rate_changes` is exactly the
+        last one made with the old rate.
+        """
         learning_rate = float(learning_rate)
         with self._lock:
             if learning_rate == self._learning_rate:
                 return
             self._learning_rate = learning_rate
-            it = self._opt.iteration if self._opt is not None else self.snapshot.iteration
-            self._learning_rate_changes.append((it, learning_rate))
-            if self._opt is not None:
-                self._opt.set_learning_rate(learning_rate)
+            if not self._in_call:
+                self._apply_learning_rate_locked()
             self._publish_locked()
 
     def set_pace(self, pace: float | None) -> None:
@@ -310,10 +316,13 @@ class OptimizerWorker:
                 n = self.chunk if self._pace is None else max(
                     1, min(self.chunk, round(self._pace * PACE_TICK)))
                 n = min(n, self._remaining)
+                self._apply_learning_rate_locked()  # a change made during the last call
+                self._in_call = True
             try:
                 opt.run(n)
             except Exception as err:
                 with self._lock:
+                    self._in_call = False
                     self._running = False
                     self._publish_locked(status="error", message=f"optimizer: {err}")
                 continue
@@ -337,6 +346,14 @@ class OptimizerWorker:
                     self._publish_locked(status="running", message="running")
                 elif self.snapshot.status == "idle":
                     self._publish_locked(message="ready: press Run")
+
+    def _apply_learning_rate_locked(self) -> None:
+        """Give the optimizer the current rate (between calls) and record where it changed."""
+        opt = self._opt
+        if opt is None or opt.learning_rate == self._learning_rate:
+            return  # an optimizer built later starts with the current rate
+        opt.set_learning_rate(self._learning_rate)
+        self._learning_rate_changes.append((opt.iteration, self._learning_rate))
 
     def _pace_delay_locked(self, iteration: int) -> float:
         """Seconds to wait before the next call so the run keeps to ``pace`` (0: go now)."""
@@ -362,8 +379,10 @@ class OptimizerWorker:
 
     def _after_chunk(self, opt: PGDOptimizer, n: int) -> None:
         with self._lock:
+            self._in_call = False
             if opt is not self._opt:
                 return
+            self._apply_learning_rate_locked()
             self._remaining = max(0, self._remaining - n)
             rate = self._rate_locked(opt.iteration)
             ending = (self._remaining == 0 or not self._running or opt.diverged
