@@ -209,6 +209,46 @@ def evaluate_vicon(
     )
 
 
+def orientation_error_deg(ts: np.ndarray, quat: np.ndarray, vicon: Vicon, times: np.ndarray,
+                          *, yaw_offset_deg: float = 0.0) -> np.ndarray:
+    """Rotation angle between an estimate and VICON at ``times``, degrees.
+
+    Args:
+        ts, quat: the estimate, (N,) seconds and (N, 4) wxyz body -> world.
+        vicon: the reference (its own clock = the estimate's).
+        times: (K,) seconds on the estimate's clock (e.g. camera frames + time offset).
+        yaw_offset_deg: heading rotation about world z applied to the estimate first (the
+            ``yaw_offset_deg`` of its :func:`evaluate_vicon` result, so both agree).
+
+    Returns:
+        (K,) geodesic angle of ``q_ref^-1 o Rz(yaw) q_est``; NaN outside either time range.
+    """
+    times = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    est = Q.slerp(np.asarray(ts, np.float64), np.asarray(quat, np.float64), times)
+    est = rotate_yaw(est, math.radians(float(yaw_offset_deg)))
+    vts = np.asarray(vicon.ts, dtype=np.float64)
+    ref = Q.slerp(vts, Q.from_matrix(np.asarray(vicon.rots, np.float64)), times)
+    out = np.degrees(Q.angle_between(est, ref))
+    outside = (times < max(ts[0], vts[0])) | (times > min(ts[-1], vts[-1]))
+    out[outside | ~np.isfinite(out)] = np.nan
+    return out
+
+
+def continuous_euler_deg(quat: np.ndarray) -> np.ndarray:
+    """ZYX ``(roll, pitch, yaw)`` of ``quat (N, 4)`` (wxyz) in degrees, yaw unwrapped.
+
+    Roll and pitch are as :func:`core.quaternion.to_euler_zyx`; yaw is continuous along the
+    sequence (steps of more than 180 deg between neighbours are taken the short way), so a
+    turn through +-180 deg plots as one curve. Non-finite rows stay NaN.
+    """
+    e = np.degrees(Q.to_euler_zyx(np.asarray(quat, dtype=np.float64)))
+    yaw = e[:, 2]
+    ok = np.isfinite(yaw)
+    if ok.any():
+        yaw[ok] = np.degrees(np.unwrap(np.radians(yaw[ok])))
+    return e
+
+
 def angular_rate_from_quat(ts: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Body-frame angular velocity (rad/s) between consecutive orientations.
 
