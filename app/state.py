@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, build_dataset, load_uploaded
+from app.estimates import BACKGROUND, CAMERA, PGD, BackgroundEstimates, vision_available
 from app.optimizer_worker import OptimizerSnapshot, OptimizerWorker
 from app.stitch_worker import StitchProgress, StitchWorker
 from app.timeline import Player
@@ -76,7 +77,10 @@ class AppState:
         self.projection = PROJECTIONS[0]
         self.follow_timeline = True
         self._stitched_version = -1
-        self._metrics_cache: tuple[int, dict[str, Any]] | None = None
+        self._metrics_cache: tuple[Any, dict[str, Any]] | None = None
+        self.estimate_name = PGD  # the "Estimate" dropdown: drives the rig and the panorama
+        self.estimates: BackgroundEstimates | None = None
+        self._stitched_source = PGD
         self.player = Player(lambda: self.time, lambda: self.duration, self.set_time,
                              on_state=lambda _p: self._notify({"status"}))
 
@@ -148,16 +152,15 @@ class AppState:
             self.dataset = full
             self.stitcher = StitchWorker(camera, on_update=self._on_stitch,
                                          width=self.panorama_width, projection=self.projection)
-            self.stitcher.set_orientation(full.ts, self.estimate)
-            self._stitched_version = self.snapshot.version
+            self._stitch_with_estimate()
             self._retarget_stitch()
-        self._notify({"dataset", "time", "panorama"})
+        self._notify({"dataset", "time", "panorama", "estimate"})
 
     def set_dataset(self, ds: Dataset) -> None:
         """Make ``ds`` current: new optimiser and stitcher, time back to 0."""
         with self._lock:
             self.player.pause()
-            old_opt, old_st = self.optimizer, self.stitcher
+            old_opt, old_st, old_est = self.optimizer, self.stitcher, self.estimates
             self.dataset = ds
             if ds.name not in self.loaders:
                 self.loaders[ds.name] = lambda d=ds: d
@@ -166,15 +169,20 @@ class AppState:
             self._metrics_cache = None
             self.optimizer = OptimizerWorker(ds.samples, ds.q0, on_update=self._on_optimizer)
             self.optimizer.warm_up()
+            opt = self.optimizer
+            self.estimates = BackgroundEstimates(
+                ds.samples, ds.q0, on_update=self._on_background,
+                wait_for=lambda: opt.compile_seconds is not None
+                or opt.snapshot.status == "error")
+            self.estimates.start_smoother()
             self.stitcher = None
             if ds.camera is not None and len(ds.camera) > 0:
                 self.stitcher = StitchWorker(ds.camera, on_update=self._on_stitch,
                                              width=self.panorama_width,
                                              projection=self.projection)
-                self.stitcher.set_orientation(ds.ts, self.estimate)
-                self._stitched_version = self.optimizer.snapshot.version
+                self._stitch_with_estimate()
                 self._retarget_stitch()
-        for w in (old_opt, old_st):
+        for w in (old_opt, old_st, old_est):
             if w is not None:
                 w.close()
         self._notify({"dataset", "time", "estimate", "cost", "panorama", "status"})
@@ -243,7 +251,18 @@ class AppState:
     # ------------------------------------------------------------------ views' queries
     @property
     def estimate(self) -> np.ndarray:
-        """(N, 4) current estimate: the optimiser's last good trajectory, else integration."""
+        """(N, 4) the selected estimate ("Estimate" dropdown); PGD (the optimiser's last good
+        trajectory, else integration) while a background one is not ready."""
+        ds = self.dataset
+        assert ds is not None
+        bg = self._selected_background()
+        if bg is not None:
+            return bg.quat
+        return self.pgd_estimate
+
+    @property
+    def pgd_estimate(self) -> np.ndarray:
+        """(N, 4) the optimiser's last good trajectory, else plain integration."""
         ds = self.dataset
         assert ds is not None
         snap = self.optimizer.snapshot if self.optimizer else None
@@ -292,49 +311,173 @@ class AppState:
         return i, np.asarray(ds.camera.frames[i])
 
     def rpy_series(self, max_points: int = 800) -> dict[str, Any]:
-        """Roll / pitch / yaw in degrees over time (decimated) for the plots.
+        """Roll / pitch / yaw in degrees over time (decimated) for the plots, yaw unwrapped
+        (continuous through +-180 deg, :func:`core.evaluation.continuous_euler_deg`).
 
-        Returns ``{"t": (P,), "estimate": (P, 3), "integration": (P, 3), "vicon": (P, 3) or
-        None}``, all on the same time axis (seconds from start); VICON is slerped onto it.
+        Returns ``{"t": (P,), "estimate": (P, 3) (the selected one), "estimates": {name:
+        (P, 3)} (PGD and every finished background estimate), "integration": (P, 3),
+        "vicon": (P, 3) or None}``, all on the same time axis (seconds from start); VICON is
+        slerped onto it.
         """
+        from core.evaluation import continuous_euler_deg
+
         ds = self.dataset
         assert ds is not None
         step = max(1, int(np.ceil(len(ds.ts) / max_points)))
         idx = np.arange(0, len(ds.ts), step)
         ts = ds.ts[idx]
         out: dict[str, Any] = {"t": ts - ds.t0}
-        out["estimate"] = np.degrees(Q.to_euler_zyx(self.estimate[idx]))
-        out["integration"] = np.degrees(Q.to_euler_zyx(ds.integration[idx]))
+        out["estimates"] = {name: continuous_euler_deg(q)[idx]
+                            for name, q in self.all_estimates().items()}
+        out["estimate"] = out["estimates"].get(self.estimate_source,
+                                               continuous_euler_deg(self.estimate)[idx])
+        out["integration"] = continuous_euler_deg(ds.integration)[idx]
         out["vicon"] = None
         if ds.vicon is not None and ds.vicon_quat is not None and len(ds.vicon) > 1:
-            out["vicon"] = np.degrees(Q.to_euler_zyx(Q.slerp(ds.vicon.ts, ds.vicon_quat, ts)))
+            out["vicon"] = continuous_euler_deg(Q.slerp(ds.vicon.ts, ds.vicon_quat, ds.ts))[idx]
         return out
 
     def metrics(self) -> dict[str, Any]:
-        """MAE / RMSE roll, pitch, yaw vs VICON (degrees) of the estimate and of integration.
+        """MAE / RMSE roll, pitch, yaw vs VICON (degrees) of every estimate and integration.
 
-        ``{"estimate": VsViconMetrics | None, "integration": ..., "error": str | None}``;
-        cached per estimate version.
+        ``{"estimate": VsViconMetrics | None (the selected one), "rows": {name:
+        VsViconMetrics} (PGD, each finished background estimate), "integration": ...,
+        "error": str | None}``; cached per estimate version and selection.
         """
         ds = self.dataset
         assert ds is not None
-        version = self.snapshot.version
+        estimates = self.all_estimates()
+        key = (self.snapshot.version, self.estimate_source, tuple(estimates))
         cached = self._metrics_cache
-        if cached is not None and cached[0] == version:
+        if cached is not None and cached[0] == key:
             return cached[1]
-        out: dict[str, Any] = {"estimate": None, "integration": None, "error": None}
+        out: dict[str, Any] = {"estimate": None, "integration": None, "rows": {}, "error": None}
         if ds.vicon is None:
             out["error"] = "no VICON for this dataset"
         else:
             from core.evaluation import evaluate_vicon
 
             try:
-                out["estimate"] = evaluate_vicon(ds.ts, self.estimate, ds.vicon)
+                out["rows"] = {name: evaluate_vicon(ds.ts, q, ds.vicon)
+                               for name, q in estimates.items()}
+                out["estimate"] = out["rows"][self.estimate_source]
                 out["integration"] = evaluate_vicon(ds.ts, ds.integration, ds.vicon)
             except ImuPanoramaError as err:
                 out["error"] = str(err)
-        self._metrics_cache = (version, out)
+        self._metrics_cache = (key, out)
         return out
+
+    # ------------------------------------------------------------------ estimates
+    def estimate_options(self) -> list[str]:
+        """Names for the "Estimate" dropdown: PGD, smoother and, where the set has a camera
+        and ``core.vision`` exists, the camera-aided one."""
+        ds = self.dataset
+        names = [PGD, BACKGROUND[0]]
+        if ds is not None and ds.camera is not None and len(ds.camera) > 0 and vision_available():
+            names.append(CAMERA)
+        return names
+
+    def all_estimates(self) -> dict[str, np.ndarray]:
+        """name -> (N, 4) of PGD and every finished background estimate, dropdown order."""
+        out = {PGD: self.pgd_estimate}
+        if self.estimates is not None:
+            out.update({n: e.quat for n, e in self.estimates.ready().items()})
+        return out
+
+    @property
+    def estimate_source(self) -> str:
+        """The estimate actually shown: the selected one, or PGD while it is not ready."""
+        bg = self._selected_background()
+        return bg.name if bg is not None else PGD
+
+    def _selected_background(self) -> Any:
+        if self.estimate_name == PGD or self.estimates is None:
+            return None
+        return self.estimates.get(self.estimate_name)
+
+    def estimate_status(self) -> str:
+        """One line for the page about the background estimates."""
+        if self.estimates is None:
+            return ""
+        parts = [f"{n}: {self.estimates.status[n]}" for n in BACKGROUND
+                 if n != CAMERA or CAMERA in self.estimate_options()
+                 or self.estimates.status[n] != "not started"]
+        if self.estimate_name != self.estimate_source:
+            parts.append(f"showing {self.estimate_source} until {self.estimate_name} is ready")
+        return "  \n".join(parts)
+
+    def select_estimate(self, name: str) -> None:
+        """Choose the estimate that drives the rig and the panorama (restitches it).
+
+        A background estimate that is not ready yet is started (the camera-aided one) and
+        takes over when it finishes; PGD is shown meanwhile."""
+        if name not in self.estimate_options():
+            raise DataError("Estimate", f"{name!r} is not available for this dataset "
+                            f"(choose {', '.join(self.estimate_options())})")
+        self.estimate_name = name
+        if name == CAMERA:
+            self.refine_with_camera()
+        self._maybe_restitch(self.snapshot, force=True)
+        self._notify({"estimate", "panorama", "status"})
+
+    def refine_with_camera(self) -> None:
+        """Start the camera-aided estimate (core.vision.refine_with_camera) in the background.
+
+        Raises DataError without a camera or without ``core.vision`` in the build."""
+        ds = self.dataset
+        if ds is None or self.estimates is None:
+            raise DataError("Refine with camera", "no dataset loaded")
+        self.estimates.refine_with_camera(ds.camera)
+
+    def _on_background(self, name: str) -> None:
+        topics = {"status"}
+        if self.estimates is not None and self.estimates.get(name) is not None:
+            topics |= {"estimate", "panorama"}
+            self._maybe_restitch(self.snapshot)
+        self._notify(topics)
+
+    def frame_inspection(self) -> dict[str, Any] | None:
+        """The camera frame at the current time, for the per-frame view.
+
+        ``{"index", "count", "t" (s from start), "frame" (H, W, 3) uint8, "outline" (polylines
+        of (col, row) on the full-resolution panorama, from core), "panorama_size" (W, H),
+        "error_deg" (vs VICON, or None)}``; None without a camera.
+        """
+        cam = self.camera_frame_at()
+        ds, st = self.dataset, self.stitcher
+        if cam is None or ds is None or ds.camera is None:
+            return None
+        k, frame = cam
+        out: dict[str, Any] = {"index": k, "count": len(ds.camera), "frame": frame,
+                               "t": float(ds.camera.ts[k] - ds.t0), "outline": [],
+                               "panorama_size": None, "error_deg": None}
+        if st is not None:
+            out["outline"] = st.frame_outline(k)
+            out["panorama_size"] = st.panorama_size
+        m = self.metrics()
+        if ds.vicon is not None and m["estimate"] is not None:
+            from core.evaluation import orientation_error_deg
+
+            bg = self._selected_background()
+            offset = bg.time_offset_s if bg is not None else 0.0
+            err = orientation_error_deg(ds.ts, self.estimate, ds.vicon,
+                                        np.array([ds.camera.ts[k] + offset]),
+                                        yaw_offset_deg=m["estimate"].yaw_offset_deg)[0]
+            out["error_deg"] = float(err) if np.isfinite(err) else None
+        return out
+
+    def _stitch_with_estimate(self) -> None:
+        """Give the stitcher the shown estimate's frame rotations (restitches)."""
+        st, ds = self.stitcher, self.dataset
+        if st is None or ds is None:
+            return
+        bg = self._selected_background()
+        if bg is not None and bg.frame_rotations is not None:
+            st.set_rotations(bg.frame_rotations)
+        else:
+            st.set_orientation(ds.ts, self.estimate)
+        self._stitched_source = self.estimate_source
+        self._stitched_version = self.snapshot.version  # after: readers see the request pending
 
     # ------------------------------------------------------------------ optimiser
     def run_optimizer(self, iterations: int, learning_rate: float,
@@ -404,12 +547,18 @@ class AppState:
     def _maybe_restitch(self, snap: OptimizerSnapshot, force: bool = False) -> None:
         """Refill the panorama with a new estimate, at most when the optimiser is idle."""
         st, ds = self.stitcher, self.dataset
-        if st is None or ds is None or snap.version == self._stitched_version:
+        if st is None or ds is None:
+            return
+        source = self.estimate_source
+        if source != PGD:  # a background estimate: restitch only when the source changes
+            if source != self._stitched_source:
+                self._stitch_with_estimate()
+            return
+        if snap.version == self._stitched_version and source == self._stitched_source:
             return
         if not force and snap.status in ("running", "compiling"):
             return  # restitch once the run ends; chunks would restart it constantly
-        st.set_orientation(ds.ts, self.estimate)
-        self._stitched_version = snap.version  # after: readers see the request pending
+        self._stitch_with_estimate()
 
     def _on_stitch(self, progress: StitchProgress) -> None:
         self._notify({"panorama"})

@@ -54,16 +54,21 @@ def make_projection(name: str, width: int = 1920) -> Any:
     return core_make_projection(name, width)
 
 
+def camera_model(camera: Camera) -> Any:
+    """The pinhole model of ``camera``'s frame size with the project's default FOV."""
+    from core.panorama import PinholeCamera
+
+    _, h, w, _ = camera.frames.shape
+    return PinholeCamera(width=int(w), height=int(h))
+
+
 def make_stitcher(projection: Any, camera: Camera) -> Any:
     """A mean-blend stitcher with exposure matching for ``camera``'s frame size (pinhole, the
     project's default FOV): exposure seams would look like misalignment in the live view
     (embedded rig: 45 dB against the world image instead of 35; ~2.5 ms per frame)."""
-    from core.panorama import PinholeCamera
     from core.panorama.stitcher import Stitcher
 
-    _, h, w, _ = camera.frames.shape
-    return Stitcher(projection, PinholeCamera(width=int(w), height=int(h)), blend="mean",
-                    exposure="match")
+    return Stitcher(projection, camera_model(camera), blend="mean", exposure="match")
 
 
 class StitchWorker:
@@ -116,6 +121,43 @@ class StitchWorker:
             self._rotations = rots
             self._dirty_reset = True
             self._wake.notify_all()
+
+    def set_rotations(self, rotations: np.ndarray) -> None:
+        """New per-frame camera -> world rotations (K, 3, 3) (NaN rows are skipped): restitch.
+
+        For estimates that place frames themselves (the camera-aided one: its time offset and
+        camera-to-body rotation, :meth:`core.vision.CameraRefinement.frame_rotations`)."""
+        rots = np.array(rotations, dtype=np.float64)
+        if rots.shape != (len(self.camera), 3, 3):
+            raise ValueError(f"expected ({len(self.camera)}, 3, 3) rotations, got {rots.shape}")
+        with self._lock:
+            self._rotations = rots
+            self._dirty_reset = True
+            self._wake.notify_all()
+
+    def frame_rotation(self, k: int) -> np.ndarray | None:
+        """(3, 3) camera -> world rotation frame ``k`` is stitched with, or None."""
+        rots = self._rotations
+        if rots is None or not 0 <= k < len(rots) or not np.isfinite(rots[k]).all():
+            return None
+        return rots[k].copy()
+
+    def frame_outline(self, k: int) -> list[np.ndarray]:
+        """Frame ``k``'s border on the full-resolution panorama: polylines of (col, row)
+        pixels (:func:`core.panorama.surface.frame_outline`); empty without a rotation."""
+        from core.panorama.surface import frame_outline
+
+        R = self.frame_rotation(k)
+        if R is None:
+            return []
+        proj = make_projection(self._projection_name, self.width)
+        return frame_outline(proj, camera_model(self.camera), R)
+
+    @property
+    def panorama_size(self) -> tuple[int, int]:
+        """(W, H) of the full-resolution panorama in the current projection."""
+        proj = make_projection(self._projection_name, self.width)
+        return int(proj.width), int(proj.height)
 
     def set_projection(self, name: str) -> None:
         make_projection(name, 8)  # validates the name
