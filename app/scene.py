@@ -9,6 +9,8 @@ Scene tree::
     /estimate/camera         camera frustum showing the current camera image
     /vicon, /vicon/rig       VICON (green)      } beside the estimate, or overlaid on it
     /integration, .../rig    integration (blue) }  ("Overlay frames")
+    /panorama                the panorama being stitched, textured on an inside-out sphere
+                             (cylinder for the cylindrical projection) centred on the rig
 
 Handles are created once and updated (``wxyz``, ``position``, ``visible``, ``image``).
 """
@@ -20,6 +22,11 @@ import viser
 
 from app.rig_model import COLORS, make_rig_mesh
 from core import quaternion as Q
+
+#: Radius of the panorama sphere / cylinder, scene units (the rig is ~0.6 long).
+SPHERE_RADIUS = 3.0
+#: Width of the sphere's texture, pixels (a reduced copy of the panorama).
+SPHERE_TEXTURE_WIDTH = 1024
 
 #: Display names of the three sources (legend, labels, plot series).
 NAMES: dict[str, str] = {"estimate": "Estimate (PGD)", "vicon": "VICON",
@@ -67,6 +74,11 @@ class SceneView:
             format="jpeg", jpeg_quality=80,
         )
         self.frame_index = -1
+        self.sphere: viser.GlbHandle | None = None
+        self.sphere_visible = True
+        self.sphere_texture: np.ndarray | None = None  # last texture sent (RGB uint8)
+        self.sphere_projection = ""
+        self.sphere_updates = 0
         self.overlay = False
         self.show = {"estimate": True, "vicon": True, "integration": True}
         self.available = {"estimate": True, "vicon": True, "integration": True}
@@ -114,3 +126,51 @@ class SceneView:
         self.frustum.fov = float(np.radians(vfov_deg))
         self.frustum.aspect = float(np.tan(np.radians(hfov_deg) / 2)
                                     / np.tan(np.radians(vfov_deg) / 2))
+
+    # ------------------------------------------------------------------ panorama sphere
+    def set_panorama_texture(self, rgb: np.ndarray | None, projection: str) -> None:
+        """Show ``rgb`` (h, w, 3) uint8, the panorama in ``projection``, on its surface.
+
+        The mesh (:func:`core.panorama.surface.projection_surface`: uv = the projection's own
+        texel of each vertex direction) is sent as a GLB with the texture as a JPEG emissive map
+        (unlit: the panorama's own colours), replacing the previous node. None removes it.
+        """
+        if rgb is None:
+            if self.sphere is not None:
+                self.sphere.remove()
+                self.sphere = None
+            self.sphere_texture = None
+            return
+        import io
+
+        import trimesh
+        from PIL import Image
+
+        from core.panorama import make_projection
+        from core.panorama.surface import projection_surface
+
+        h, w = rgb.shape[:2]
+        mesh = projection_surface(make_projection(projection, w, h), radius=SPHERE_RADIUS)
+        buf = io.BytesIO()
+        Image.fromarray(np.ascontiguousarray(rgb[..., :3])).save(buf, format="JPEG", quality=80)
+        tex = Image.open(io.BytesIO(buf.getvalue()))
+        mat = trimesh.visual.material.PBRMaterial(
+            emissiveTexture=tex, emissiveFactor=[1.0, 1.0, 1.0], baseColorFactor=[0, 0, 0, 255],
+            metallicFactor=0.0, roughnessFactor=1.0)
+        tm = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False,
+                             visual=trimesh.visual.TextureVisuals(uv=mesh.uv, material=mat))
+        self.sphere = self.server.scene.add_mesh_trimesh(
+            "/panorama", tm, visible=self.sphere_visible, cast_shadow=False,
+            receive_shadow=False)
+        self.sphere_texture = np.ascontiguousarray(rgb[..., :3])
+        self.sphere_projection = projection
+        self.sphere_updates += 1
+
+    def set_sphere_visible(self, visible: bool) -> None:
+        self.sphere_visible = bool(visible)
+        if self.sphere is not None:
+            self.sphere.visible = self.sphere_visible
+
+    def set_estimate_label(self, name: str) -> None:
+        """Name the estimate that drives the rig model (the "Estimate" dropdown)."""
+        self.labels["estimate"].text = f"Estimate ({name})"

@@ -24,12 +24,14 @@ import viser
 
 from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, course_set_loader, synthetic_dataset
 from app.panels.data import DataPanel
+from app.panels.estimate import EstimatePanel
 from app.panels.metrics import MetricsPanel
 from app.panels.optimizer import OptimizerPanel
-from app.panels.panorama import PanoramaPanel
+from app.panels.panorama import PanoramaPanel, composite
+from app.panels.panorama_view import PanoramaView
 from app.panels.plots import PlotsPanel
 from app.panels.timeline import TimelinePanel
-from app.scene import SceneView
+from app.scene import SPHERE_TEXTURE_WIDTH, SceneView
 from app.state import AppState
 
 log = logging.getLogger("imu_panorama.app")
@@ -38,6 +40,7 @@ log = logging.getLogger("imu_panorama.app")
 THROTTLE: dict[str, float] = {
     "time": 1 / 30, "estimate": 0.25, "cost": 0.2, "panorama": 0.25, "status": 0.1,
     "dataset": 0.0, "plot_time": 0.2,
+    "sphere": 1.0,  # the 3D panorama sphere's texture (a ~150 kB GLB each time)
 }
 
 
@@ -76,11 +79,15 @@ class ImuPanoramaApp:
         main_panel.set_width(400)
         self.scene = SceneView(self.server)
         self.data_panel = DataPanel(self.server, state)
+        self.estimate_panel = EstimatePanel(self.server, state, self.scene)
         self.timeline = TimelinePanel(self.server, state, self.scene)
         self.optimizer_panel = OptimizerPanel(self.server, state)
         self.panorama_panel = PanoramaPanel(self.server, state)
         self.metrics_panel = MetricsPanel(self.server, state)
         self.plots = PlotsPanel(self.server, state)
+        self.panorama_view = PanoramaView(self.server, state, self.plots.panorama_tab)
+        self.panorama_panel.on_sphere = self._show_sphere
+        self._sphere_key: tuple = ()
         self._dirty: set[str] = set()
         self._last: dict[str, float] = {}
         self._cv = threading.Condition()
@@ -111,6 +118,8 @@ class ImuPanoramaApp:
     def _mark(self, topics: set[str]) -> None:
         if "time" in topics:
             topics = topics | {"plot_time"}  # the plots' marker follows at a lower rate
+        if topics & {"panorama", "dataset", "estimate"}:
+            topics = topics | {"sphere"}
         with self._cv:
             self._dirty |= topics
             self._cv.notify()
@@ -171,7 +180,33 @@ class ImuPanoramaApp:
         self.panorama_panel.refresh(topics)
         self.metrics_panel.refresh(topics)
         self.plots.refresh(plot_topics)
+        self.estimate_panel.refresh(topics)
+        self.panorama_view.refresh(plot_topics)
+        if topics & {"sphere", "dataset"}:
+            self.refresh_sphere()
         self.refresh_count += 1
+
+    def refresh_sphere(self) -> None:
+        """Send the panorama so far to the 3D sphere (reduced texture, when it changed)."""
+        sw = self.state.stitcher
+        if sw is None:
+            self._sphere_key = ()
+            self.scene.set_panorama_texture(None, "")
+            return
+        p = sw.progress
+        key = (id(sw), p.version, p.projection)
+        if key == self._sphere_key or not self.scene.sphere_visible:
+            return
+        prev = sw.preview(SPHERE_TEXTURE_WIDTH)
+        if prev is None:
+            return
+        self._sphere_key = key
+        self.scene.set_panorama_texture(composite(prev), p.projection)
+
+    def _show_sphere(self, visible: bool) -> None:
+        self.scene.set_sphere_visible(visible)
+        if visible:
+            self._mark({"sphere"})
 
     # ------------------------------------------------------------------ lifetime
     def stop(self) -> None:

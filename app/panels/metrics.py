@@ -1,5 +1,6 @@
-"""Metrics panel: MAE / RMSE roll, pitch, yaw vs VICON for the current estimate (and for plain
-integration), plus the calibration summary (static period, biases, saturation)."""
+"""Metrics panel: MAE / RMSE roll, pitch, yaw vs VICON, one row per estimate (PGD, smoother,
+smoother + camera when computed) and plain integration, plus the calibration summary (static
+period, biases, saturation)."""
 
 from __future__ import annotations
 
@@ -27,18 +28,21 @@ class MetricsPanel:
             self.calibration.content = self.calibration_markdown()
 
     def metrics_markdown(self) -> str:
-        m = self.state.metrics()
+        st = self.state
+        m = st.metrics()
         if m["estimate"] is None:
             return f"vs VICON: {m['error'] or 'n/a'}"
         rows = []
-        for name, key in (("estimate", "estimate"), ("integration", "integration")):
-            r = m[key]
-            rows.append([name] + [f"{r.mae_deg[a]:.2f} / {r.rmse_deg[a]:.2f}"
-                                  for a in ("roll", "pitch", "yaw")])
+        items = [*m["rows"].items(), ("integration", m["integration"])]
+        for name, r in items:
+            shown = name == st.estimate_source
+            label = f"**{name}** (shown)" if shown else name
+            rows.append([label] + [f"{r.mae_deg[a]:.2f} / {r.rmse_deg[a]:.2f}"
+                                   for a in ("roll", "pitch", "yaw")])
         e = m["estimate"]
         return (md_table(["vs VICON (deg)", "roll MAE/RMSE", "pitch", "yaw"], rows)
-                + f"\n\n{e.n_matched} VICON frames, heading aligned by "
-                  f"{e.yaw_offset_deg:.1f} deg over the first {e.align_seconds:g} s")
+                + f"\n\n{e.n_matched} VICON frames, heading aligned over the first "
+                  f"{e.align_seconds:g} s (each estimate its own offset)")
 
     def calibration_markdown(self) -> str:
         ds = self.state.dataset

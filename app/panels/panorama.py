@@ -1,7 +1,8 @@
-"""Panorama panel: projection, live preview (downscaled JPEG), progress, PNG export.
+"""Panorama panel: projection, "Panorama sphere" (the 3D view's textured sphere), progress,
+PNG export. The live image is in the docked "Panorama" tab (:mod:`app.panels.panorama_view`).
 
-The full-resolution panorama stays on the server (in the stitch worker); the page gets a small
-JPEG preview at a throttled rate. "Export panorama PNG" sends the full-resolution PNG to the
+The full-resolution panorama stays on the server (in the stitch worker); the page gets
+downscaled JPEGs at a throttled rate. "Export panorama PNG" sends the full-resolution PNG to the
 browser that clicked (a file download) and, with ``--export-dir``, also writes it there.
 """
 
@@ -36,12 +37,14 @@ class PanoramaPanel:
             self.follow = gui.add_checkbox("Follow timeline", initial_value=True,
                                            hint="fill the panorama up to the current time")
             self.stitch_all = gui.add_button("Stitch all frames", icon=viser.Icon.PHOTO)
-            self.image = gui.add_image(np.full((60, 120, 3), 40, np.uint8), label="Panorama",
-                                       format="jpeg", jpeg_quality=80)
+            self.sphere = gui.add_checkbox("Panorama sphere", initial_value=True,
+                                           hint="the panorama on a sphere (cylinder) around "
+                                           "the rig in the 3D view")
             self.progress = gui.add_progress_bar(0.0)
             self.info = gui.add_markdown("")
             self.export = gui.add_button("Export panorama PNG", icon=viser.Icon.DOWNLOAD)
         self._shown_version = -1
+        self.on_sphere = lambda _visible: None  # set by the app (the scene shows the sphere)
         self._written: tuple[str, bool] | None = None
 
         @self.projection.on_update
@@ -53,6 +56,10 @@ class PanoramaPanel:
         @guarded(server, "Follow timeline")
         def _(_: viser.GuiEvent) -> None:
             state.set_follow_timeline(self.follow.value)
+
+        @self.sphere.on_update
+        def _(_: viser.GuiEvent) -> None:
+            self.on_sphere(bool(self.sphere.value))
 
         @self.stitch_all.on_click
         @guarded(server, "Stitch all frames")
@@ -88,7 +95,6 @@ class PanoramaPanel:
         sw = st.stitcher
         if sw is None:
             if topics & {"dataset", "panorama"}:
-                self.image.image = np.full((60, 120, 3), 40, np.uint8)
                 self.progress.value = 0.0
                 self.info.content = ("rendering the camera frames in the background ..."
                                      if st.camera_pending else "no camera in this dataset")
@@ -99,9 +105,6 @@ class PanoramaPanel:
         if p.version == self._shown_version and "dataset" not in topics:
             return
         self._shown_version = p.version
-        prev = sw.preview(PREVIEW_WIDTH)
-        if prev is not None:
-            self.image.image = composite(prev)  # JPEG-encoded here, in the refresh thread
         self.progress.value = float(100.0 * p.done / p.total) if p.total else 0.0
         err = f"  \n⚠ {sw.error}" if sw.error else ""
         self.info.content = (f"{p.projection}: {p.used} of {p.total} frames stitched, "

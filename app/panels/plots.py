@@ -14,13 +14,17 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.estimates import CAMERA, PGD, SMOOTHER
 from app.optimizer_worker import record_get, record_terms
 from app.rig_model import COLORS, hex_color
 from app.scene import NAMES
 from app.state import AppState
 
 AXES = ("roll", "pitch", "yaw")
-SOURCES = ("estimate", "vicon", "integration")
+#: Orientation-plot series after the time axis: every estimate, then the references.
+ESTIMATE_SERIES = (PGD, SMOOTHER, CAMERA)
+ESTIMATE_COLORS: dict[str, tuple[int, int, int]] = {
+    PGD: COLORS["estimate"], SMOOTHER: (140, 60, 200), CAMERA: (205, 30, 95)}
 
 #: At most this many cost records are sent (decimated uniformly, the last one kept).
 MAX_COST_POINTS = 1500
@@ -62,14 +66,17 @@ class PlotsPanel:
         empty = np.zeros(0)
         # A movable panel docked on the left: the plots get room without pushing the controls.
         self.panel = gui.add_panel()
+        # the panorama first (front and centre); filled by app.panels.panorama_view
+        self.panorama_tab = self.panel.add_tab("Panorama", viser.Icon.PHOTO)
         with self.panel.add_tab("Orientation", viser.Icon.CHART_LINE):
             self.rpy: dict[str, viser.GuiUplotHandle] = {}
             for axis in AXES:
                 self.rpy[axis] = gui.add_uplot(
-                    data=(empty, empty, empty, empty, empty),
+                    data=(empty,) * (len(ESTIMATE_SERIES) + 4),
                     series=(
                         {"label": "t (s)"},
-                        *[_series(NAMES[s], COLORS[s]) for s in SOURCES],
+                        *[_series(n, ESTIMATE_COLORS[n]) for n in ESTIMATE_SERIES],
+                        *[_series(NAMES[s], COLORS[s]) for s in ("vicon", "integration")],
                         {"label": "now", "stroke": "#d00", "width": 1.5, "scale": "now",
                          "points": {"show": False}},
                     ),
@@ -77,7 +84,7 @@ class PlotsPanel:
                             "now": {"auto": False, "range": [0.0, 1.0]}},
                     axes=({}, {"label": f"{axis} (deg)"},),
                     legend={"show": axis == "roll"},
-                    title=f"{axis.capitalize()} (deg)",
+                    title=f"{axis.capitalize()} (deg)" + (", unwrapped" if axis == "yaw" else ""),
                     aspect=2.0,
                 )
         with self.panel.add_tab("Cost", viser.Icon.CHART_DOTS):
@@ -121,10 +128,11 @@ class PlotsPanel:
         assert data is not None
         t = data["t"]
         nan = np.full(t.shape, np.nan)
+        est = data.get("estimates", {})
         for i, axis in enumerate(AXES):
-            ys = [data["estimate"][:, i],
-                  data["vicon"][:, i] if data["vicon"] is not None else nan,
-                  data["integration"][:, i]]
+            ys = [est[n][:, i] if n in est else nan for n in ESTIMATE_SERIES]
+            ys += [data["vicon"][:, i] if data["vicon"] is not None else nan,
+                   data["integration"][:, i]]
             # uPlot draws NaN as nothing; a missing VICON series simply stays empty.
             # Explicit y range: uPlot's auto-range does not skip NaN (VICON gaps).
             rng = y_range(ys)
