@@ -132,8 +132,10 @@ class SceneView:
         """Show ``rgb`` (h, w, 3) uint8, the panorama in ``projection``, on its surface.
 
         The mesh (:func:`core.panorama.surface.projection_surface`: uv = the projection's own
-        texel of each vertex direction) is sent as a GLB with the texture as a JPEG emissive map
-        (unlit: the panorama's own colours), replacing the previous node. None removes it.
+        texel of each vertex direction) is sent as a GLB with the texture as a JPEG, marked
+        unlit (``KHR_materials_unlit``: the panorama's own colours, and cheap to draw: a lit
+        PBR sphere filling the view made software WebGL ~20x slower), replacing the previous
+        node. None removes it.
         """
         if rgb is None:
             if self.sphere is not None:
@@ -154,14 +156,15 @@ class SceneView:
         buf = io.BytesIO()
         Image.fromarray(np.ascontiguousarray(rgb[..., :3])).save(buf, format="JPEG", quality=80)
         tex = Image.open(io.BytesIO(buf.getvalue()))
-        mat = trimesh.visual.material.PBRMaterial(
-            emissiveTexture=tex, emissiveFactor=[1.0, 1.0, 1.0], baseColorFactor=[0, 0, 0, 255],
-            metallicFactor=0.0, roughnessFactor=1.0)
+        mat = trimesh.visual.material.PBRMaterial(baseColorTexture=tex, metallicFactor=0.0,
+                                                  roughnessFactor=1.0)
         tm = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False,
                              visual=trimesh.visual.TextureVisuals(uv=mesh.uv, material=mat))
-        self.sphere = self.server.scene.add_mesh_trimesh(
-            "/panorama", tm, visible=self.sphere_visible, cast_shadow=False,
-            receive_shadow=False)
+        out = io.BytesIO()
+        tm.export(out, file_type="glb")
+        self.sphere = self.server.scene.add_glb(
+            "/panorama", unlit_glb(out.getvalue()), visible=self.sphere_visible,
+            cast_shadow=False, receive_shadow=False)
         self.sphere_texture = np.ascontiguousarray(rgb[..., :3])
         self.sphere_projection = projection
         self.sphere_updates += 1
@@ -174,3 +177,23 @@ class SceneView:
     def set_estimate_label(self, name: str) -> None:
         """Name the estimate that drives the rig model (the "Estimate" dropdown)."""
         self.labels["estimate"].text = f"Estimate ({name})"
+
+
+def unlit_glb(glb: bytes) -> bytes:
+    """``glb`` with every material marked ``KHR_materials_unlit`` (three.js then draws it
+    with a basic material: texture colours as they are, no lighting)."""
+    import json
+    import struct
+
+    n_json = struct.unpack("<I", glb[12:16])[0]
+    gltf = json.loads(glb[20:20 + n_json])
+    rest = glb[20 + n_json:]
+    for mat in gltf.get("materials", []):
+        mat.setdefault("extensions", {})["KHR_materials_unlit"] = {}
+    used = gltf.setdefault("extensionsUsed", [])
+    if "KHR_materials_unlit" not in used:
+        used.append("KHR_materials_unlit")
+    js = json.dumps(gltf, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)  # chunks are 4-byte aligned, JSON padded with spaces
+    body = struct.pack("<I4s", len(js), b"JSON") + js + rest
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body

@@ -82,7 +82,8 @@ def _glb_mesh(glb: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     attrs = gltf["meshes"][0]["primitives"][0]["attributes"]
     mat = gltf["materials"][gltf["meshes"][0]["primitives"][0]["material"]]
-    tex = gltf["textures"][mat["emissiveTexture"]["index"]]
+    assert "KHR_materials_unlit" in mat["extensions"]
+    tex = gltf["textures"][mat["pbrMetallicRoughness"]["baseColorTexture"]["index"]]
     img = cv2.imdecode(np.frombuffer(view(gltf["images"][tex["source"]]["bufferView"]),
                                      np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     return accessor(attrs["POSITION"], 3), accessor(attrs["TEXCOORD_0"], 2), img
@@ -96,7 +97,7 @@ def test_panorama_tab_is_in_view_and_shows_the_panorama(app, page):
     assert tab.count() == 1
     assert page.get_by_role("tab", name="Orientation").count() == 1
     assert page.get_by_role("tab", name="Cost").count() == 1
-    tab.click()
+    assert tab.get_attribute("aria-selected") == "true"  # shown from the start
     # the tab's first image (viser images carry no alt text; the label is beside it)
     imgs = page.locator("img[src^='blob:']")
     wait_for(lambda: imgs.count() >= 1 and imgs.first.evaluate("e => e.naturalWidth") == PANO_W,
