@@ -215,8 +215,8 @@ class ImuPanoramaApp:
             self._closed = True
             self._cv.notify_all()
         self.state.close()
+        self._thread.join(2.0)  # a redraw in progress ends before the server goes
         self.server.stop()
-        self._thread.join(2.0)
 
 
 def create_app(

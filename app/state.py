@@ -615,6 +615,8 @@ class AppState:
     def close(self, timeout: float = 5.0) -> None:
         """Stop the player and the workers and wait for their threads to end."""
         self.player.close()
+        if self.estimates is not None:
+            self.estimates.close()
         workers = [w for w in (self.optimizer, self.stitcher) if w is not None]
         for w in workers:
             w.close()

@@ -1,7 +1,9 @@
 """Write ``docs/img/app.png``: a screenshot of the app on the synthetic rig.
 
 Starts the app in this process on a free port (synthetic rig, the page's defaults), runs a
-short optimisation, stitches the panorama, moves the timeline, then photographs the page with
+short optimisation, shows the background smoother's estimate, stitches every frame with it (the
+"Panorama" tab and the panorama sphere around the rig in the 3D view), moves the timeline to a
+camera frame (its outline on the panorama), then photographs the page at 1600x1000 with
 headless Chromium (Debian's ``/usr/bin/chromium`` through Playwright; never a downloaded
 browser). Usage::
 
@@ -37,8 +39,8 @@ def _wait(cond, timeout: float, what: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "img" / "app.png"))
-    ap.add_argument("--width", type=int, default=1440)
-    ap.add_argument("--height", type=int, default=900)
+    ap.add_argument("--width", type=int, default=1600)
+    ap.add_argument("--height", type=int, default=1000)
     args = ap.parse_args(argv)
 
     import cv2
@@ -57,6 +59,9 @@ def main(argv: list[str] | None = None) -> int:
         st.run_optimizer(150, 0.02)
         _wait(lambda: st.snapshot.status not in ("running", "compiling"), 180, "the optimiser")
         _wait(lambda: st.stitcher is not None, 300, "the synthetic camera")
+        _wait(lambda: "smoother" in st.all_estimates(), 120, "the background smoother")
+        st.select_estimate("smoother")
+        st.stitch_all()
         st.set_time(0.62 * st.duration)
         st.stitcher.wait_idle(120)
         with sync_playwright() as p:
@@ -68,11 +73,11 @@ def main(argv: list[str] | None = None) -> int:
             # hide the notifications (the software-rendering warning) for the figure
             page.evaluate("""() => document.querySelectorAll('[class*="Notification-root"]')
                 .forEach(e => e.style.display = 'none')""")
-            # show the panorama panel: collapse the Data folder, scroll to the export button
-            page.get_by_text("Data", exact=True).first.click()
-            page.get_by_role("button", name="Export panorama PNG").scroll_into_view_if_needed()
-            time.sleep(1.0)
-            png = page.screenshot()
+            # the sphere's texture is sent at most once a second: let the last one arrive
+            _wait(lambda: app._sphere_key and app._sphere_key[1] == st.stitcher.progress.version,
+                  30, "the panorama sphere")
+            time.sleep(3.0)
+            png = page.screenshot(timeout=180_000)
             browser.close()
     finally:
         app.stop()

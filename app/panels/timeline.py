@@ -12,13 +12,15 @@ from app.state import AppState
 from app.timeline import SPEEDS
 
 
-def legend_html() -> str:
-    """Coloured squares naming the three sources (same colours as the plots)."""
+def legend_html(estimate: str = "PGD") -> str:
+    """Coloured squares naming the three sources (same colours as the 3D frames); the
+    estimate's entry names the estimate that drives the rig (the "Estimate" dropdown)."""
+    names = {**NAMES, "estimate": f"Estimate ({estimate})"}
     items = "".join(
         f'<div style="display:flex;align-items:center;gap:6px;font-size:0.85em">'
         f'<span style="display:inline-block;width:12px;height:12px;border-radius:2px;'
         f'background:{hex_color(COLORS[k])}"></span>{v}</div>'
-        for k, v in NAMES.items()
+        for k, v in names.items()
     )
     return f'<div style="display:flex;gap:12px;flex-wrap:wrap;padding:2px 0">{items}</div>'
 
@@ -44,6 +46,7 @@ class TimelinePanel:
             self.show_vicon = gui.add_checkbox("Show VICON", initial_value=True)
             self.show_integration = gui.add_checkbox("Show integration", initial_value=True)
         self._playing_label = False
+        self._legend_for = "PGD"
         # The slider value this panel last wrote (None: follow the state). A different value
         # is a client's scrub whose callback has not run yet: refresh must not overwrite it
         # (while playing, the slider is rewritten 30 times a second and scrubs were lost).
@@ -108,6 +111,10 @@ class TimelinePanel:
                     v += 1e-9
                 self._written = v
                 self.time.value = v
+        if topics & {"estimate", "dataset"} and st.dataset is not None \
+                and st.estimate_source != self._legend_for:
+            self._legend_for = st.estimate_source
+            self.legend.content = legend_html(self._legend_for)
         playing = st.player.playing
         if playing != self._playing_label:
             self._playing_label = playing
