@@ -3,10 +3,11 @@
 * ``"smoother"``: core's default estimator (:func:`core.estimators.estimate` with
   ``"smoother"``), started when a dataset loads (after the optimiser's JIT warm-up has had the
   CPU, at most a few seconds later).
-* ``"smoother + camera"``: :func:`core.vision.refine_with_camera` on the smoother's estimate
-  and the dataset's camera (issue 10), started by "Refine with camera" or by choosing it in the
+* ``"smoother + camera"``: :func:`core.vision.camera_aided_estimate` (the composition the CLI
+  uses too: :func:`core.vision.refine_with_camera` on the smoother's estimate, reused here) on
+  the dataset's camera (issue 10), started by "Refine with camera" or by choosing it in the
   "Estimate" dropdown. Its frames are placed with its own time offset and camera-to-body
-  rotation (:meth:`core.vision.CameraRefinement.frame_rotations`). Offered only where the set
+  rotation (:meth:`core.vision.CameraAidedEstimate.frame_orientations`). Offered only where the set
   has a camera and ``core.vision`` is part of the build.
 
 The app only calls core and keeps the results; all estimation is in core.
@@ -52,6 +53,7 @@ class Estimate:
             estimate's own, with its R_body_cam), or None: slerp ``quat`` at the frame times.
         info: one line for the page (time taken, acceptance reason).
         refinement: the :class:`core.vision.CameraRefinement`, for the camera-aided one.
+        result: the core :class:`~core.estimate_types.EstimateResult` it came from.
     """
 
     name: str
@@ -60,6 +62,7 @@ class Estimate:
     frame_rotations: np.ndarray | None = None
     info: str = ""
     refinement: Any = None
+    result: Any = None
 
 
 class BackgroundEstimates:
@@ -159,7 +162,7 @@ class BackgroundEstimates:
 
         t = time.perf_counter()
         res = estimate(self.samples, SMOOTHER, q0=self.q0)
-        return Estimate(SMOOTHER, np.asarray(res.quat, np.float64),
+        return Estimate(SMOOTHER, np.asarray(res.quat, np.float64), result=res,
                         info=f"{res.iterations} Gauss-Newton iterations, "
                              f"{time.perf_counter() - t:.1f} s")
 
@@ -171,18 +174,23 @@ class BackgroundEstimates:
                 raise DataError(CAMERA, f"the smoother did not finish ({self.status[SMOOTHER]})")
         base = self.get(SMOOTHER)
         assert base is not None
-        from core.vision import refine_with_camera
+        from core.vision import camera_aided_estimate
 
         def progress(stage: str, fraction: float) -> None:
             self.status[CAMERA] = f"{stage} {100 * fraction:.0f}%"
-            self._on_update(CAMERA)
+            if not self._closed:
+                self._on_update(CAMERA)
 
-        ref = refine_with_camera(self.samples, self.q0, base.quat, camera, progress=progress)
-        rots = np.asarray(ref.frame_rotations(np.asarray(self.samples.ts), camera.ts))
-        verdict = "accepted" if ref.accepted else "kept IMU-only"
-        return Estimate(CAMERA, np.asarray(ref.quat, np.float64),
+        cae = camera_aided_estimate(self.samples, camera, q0=self.q0, imu_only=base.result,
+                                    stage_progress=progress)
+        ref = cae.refinement
+        rots = np.asarray(cae.frame_orientations(camera.ts).R)
+        reason = ref.reason
+        if not reason.startswith(("accepted", "kept", "refinement skipped")):
+            reason = f"{'accepted' if ref.accepted else 'kept IMU-only'}: {reason}"
+        return Estimate(CAMERA, np.asarray(cae.result.quat, np.float64), result=cae.result,
                         time_offset_s=float(ref.time_offset_s), frame_rotations=rots,
-                        info=f"{verdict}: {ref.reason} (time offset "
+                        info=f"{reason} (time offset "
                              f"{1e3 * ref.time_offset_s:.0f} ms, camera rotation "
                              f"{ref.camera_rotation_deg:.2f} deg, {ref.refine_seconds:.1f} s)",
                         refinement=ref)

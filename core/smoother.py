@@ -35,6 +35,10 @@ one setting carries across sampling rates, 100 Hz course rig and 286 Hz BROAD):
   it traded tilt for bias and made roll/pitch worse.)
 * gauge: the heading (rotation about world z) is unobservable without a magnetometer; a
   prior on the yaw component of ``delta_0`` keeps the initial heading of the initialisation.
+* optional absolute-orientation priors (:class:`OrientationPriors`, e.g. camera rotations)
+  ``r_i = Log(target_i^-1 q_i)`` (body frame), whitened by ``sigma_rad``, Huber loss; they fix
+  the heading, so the gauge prior above is dropped when they are given. They are unary (one
+  sample each), so they add to diagonal blocks only.
 
 Every residual links at most two neighbouring samples, so the Gauss-Newton normal equations
 are block tridiagonal: they are stored in LAPACK lower banded form (``9 T`` rows, bandwidth
@@ -57,11 +61,14 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.linalg import LinAlgError, cho_solve_banded, cholesky_banded
+from scipy.linalg import LinAlgError
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from core import quaternion as quat
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
+from core.estimate_types import EstimateOptions, EstimateResult
+from core.so3 import hat, left_jacobian_inv, right_jacobian, right_jacobian_inv
 
 #: Standard gravity, m/s^2 (converts the accelerometer's g to the velocity's m/s).
 G0 = 9.80665
@@ -152,6 +159,57 @@ class SmootherParams:
             raise DataError("smoother parameters", "max_iterations must be >= 0")
 
 
+@dataclass(frozen=True)
+class OrientationPriors:
+    """Unary absolute-orientation factors on IMU samples (e.g. from the camera).
+
+    Each prior adds the residual ``r_i = Log(target_i^-1 q_index_i)`` (rad, body frame: the
+    right perturbation of the sample's orientation) whitened by ``sigma_rad`` and under a Huber
+    loss with threshold ``huber_k`` on the whitened norm. When priors are given, the smoother
+    drops its heading-gauge prior on sample 0 (the priors fix the heading). A prior touches
+    one sample only, so the normal equations stay block tridiagonal.
+
+    Attributes:
+        index: (M,) int, IMU sample indices, ``0 <= index < T``; need not be unique.
+        quat: (M, 4) target orientations, wxyz body -> world.
+        sigma_rad: (M,) or (M, 3) standard deviation of the body-frame tangent error, rad.
+        huber_k: Huber threshold on the whitened residual norm. Default 3.
+    """
+
+    index: np.ndarray
+    quat: np.ndarray
+    sigma_rad: np.ndarray
+    huber_k: float = 3.0
+
+    def checked(self, T: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Validate against ``T`` samples; returns ``(index (M,), unit quat (M, 4),
+        information (M, 3) = 1 / sigma^2)``. Raises :class:`DataError` on bad input."""
+        src = "orientation priors"
+        idx = np.asarray(self.index)
+        if idx.ndim != 1 or (idx.size and idx.dtype.kind not in "iu"):
+            raise DataError(src, f"index must be a (M,) int array, got {idx.shape} {idx.dtype}")
+        m = idx.shape[0]
+        if m and (idx.min() < 0 or idx.max() >= T):
+            raise DataError(src, f"index must lie in [0, {T}), got {int(idx.min())}.."
+                            f"{int(idx.max())}")
+        q = np.asarray(self.quat, dtype=np.float64)
+        if q.shape != (m, 4) or not np.isfinite(q).all():
+            raise DataError(src, f"quat must be ({m}, 4) finite numbers, got {q.shape}")
+        nq = np.linalg.norm(q, axis=1)
+        if np.any(nq < 1e-12):
+            raise DataError(src, "quat has a zero row")
+        sig = np.asarray(self.sigma_rad, dtype=np.float64)
+        if sig.shape == (m,):
+            sig = np.repeat(sig[:, None], 3, axis=1)
+        if sig.shape != (m, 3) or not (np.isfinite(sig).all() and np.all(sig > 0)):
+            raise DataError(src, f"sigma_rad must be ({m},) or ({m}, 3) positive numbers, "
+                            f"got {np.shape(self.sigma_rad)}")
+        k = float(self.huber_k)
+        if not (np.isfinite(k) and k > 0):
+            raise DataError(src, f"huber_k must be > 0, got {self.huber_k}")
+        return idx.astype(np.int64), q / nq[:, None], 1.0 / sig**2
+
+
 @dataclass
 class SmootherState:
     """The current estimate (all arrays have one row per IMU sample).
@@ -190,41 +248,79 @@ class SmootherResult:
         return self.state.quat
 
 
-# ----------------------------------------------------------------------------- SO(3) helpers
+# ----------------------------------------------------------------------------- fast quaternions
+# Plain float64 numpy on (N, 4) wxyz arrays, the same formulas as core.quaternion without its
+# array-API genericity (3-6x faster at these sizes; the smoother evaluates them every step).
 
 
-def _hat(v: np.ndarray) -> np.ndarray:
-    """Skew matrices ``[v]x`` (..., 3, 3) with ``[v]x u = v x u``."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], -1),
-        np.stack([v[..., 2], z, -v[..., 0]], -1),
-        np.stack([-v[..., 1], v[..., 0], z], -1),
-    ], -2)
+def _qmul(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Hamilton product ``p o q`` of (N, 4) wxyz arrays."""
+    pw, px, py, pz = p[:, 0], p[:, 1], p[:, 2], p[:, 3]
+    qw, qx, qy, qz = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
+    out[:, 0] = pw * qw - px * qx - py * qy - pz * qz
+    out[:, 1] = pw * qx + px * qw + py * qz - pz * qy
+    out[:, 2] = pw * qy - px * qz + py * qw + pz * qx
+    out[:, 3] = pw * qz + px * qy - py * qx + pz * qw
+    return out
 
 
-def _jr(phi: np.ndarray) -> np.ndarray:
-    """Right Jacobian of SO(3), ``Exp(phi + d) ~ Exp(phi) Exp(Jr(phi) d)``, (..., 3, 3)."""
-    th2 = np.sum(phi * phi, -1)
-    small = th2 < 1e-8
-    th = np.sqrt(np.where(small, 1.0, th2))
-    th2s = np.where(small, 1.0, th2)
-    a = np.where(small, 0.5 - th2 / 24.0, (1 - np.cos(th)) / th2s)
-    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (th - np.sin(th)) / (th2s * th))
-    K = _hat(phi)
-    return np.eye(3) - a[..., None, None] * K + b[..., None, None] * (K @ K)
+def _qconj(q: np.ndarray) -> np.ndarray:
+    out = -q
+    out[:, 0] = q[:, 0]
+    return out
 
 
-def _jr_inv(phi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobian of SO(3), ``Log(Exp(phi) Exp(d)) ~ phi + Jr^-1(phi) d``."""
-    th2 = np.sum(phi * phi, -1)
-    small = th2 < 1e-8
-    th = np.sqrt(np.where(small, 1.0, th2))
-    c = np.where(small, 1.0 / 12.0 + th2 / 720.0,
-                 1.0 / np.where(small, 1.0, th2)
-                 - (1 + np.cos(th)) / (2 * th * np.where(small, 1.0, np.sin(th))))
-    K = _hat(phi)
-    return np.eye(3) + 0.5 * K + c[..., None, None] * (K @ K)
+def _qexp(phi: np.ndarray) -> np.ndarray:
+    """Unit quaternions (N, 4) of rotation vectors ``phi`` (N, 3), rad."""
+    th2 = np.einsum("ij,ij->i", phi, phi)
+    small = th2 < 1e-12
+    th = np.sqrt(th2)
+    half = 0.5 * th
+    k = np.where(small, 0.5 - th2 / 48.0, np.sin(half) / np.where(small, 1.0, th))
+    out = np.empty((phi.shape[0], 4))
+    out[:, 0] = np.cos(half)
+    out[:, 1:] = phi * k[:, None]
+    return out
+
+
+def _qlog(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3), rad, angle in [0, pi], of unit quaternions (N, 4)."""
+    w = q[:, 0]
+    sign = np.where(w < 0, -1.0, 1.0)
+    w = w * sign
+    v = q[:, 1:]
+    n2 = np.einsum("ij,ij->i", v, v)
+    small = n2 < 1e-12
+    n = np.sqrt(np.where(small, 1.0, n2))
+    ws = np.where(small, w, 1.0)
+    ratio = np.where(small, 2.0 / ws - 2.0 * n2 / (3.0 * ws**3), 2.0 * np.arctan2(n, w) / n)
+    return v * (ratio * sign)[:, None]
+
+
+def _qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors (N, 3) by unit quaternions (N, 4): ``q v q^-1``."""
+    u = q[:, 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + q[:, :1] * t + np.cross(u, t)
+
+
+def _qmat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4), body -> world."""
+    w, x, y, z = np.ascontiguousarray(q.T)
+    R = np.empty((9, q.shape[0]))
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, wx, wy, wz = x * y, x * z, y * z, w * x, w * y, w * z
+    R[0] = 1 - 2 * (yy + zz)
+    R[1] = 2 * (xy - wz)
+    R[2] = 2 * (xz + wy)
+    R[3] = 2 * (xy + wz)
+    R[4] = 1 - 2 * (xx + zz)
+    R[5] = 2 * (yz - wx)
+    R[6] = 2 * (xz - wy)
+    R[7] = 2 * (yz + wx)
+    R[8] = 1 - 2 * (xx + yy)
+    return np.ascontiguousarray(R.T).reshape(-1, 3, 3)
 
 
 # ----------------------------------------------------------------------------- the problem
@@ -242,9 +338,17 @@ class _Problem:
     w_vprior: np.ndarray  # (T,) information of the velocity prior, (m/s)^-2
     w_bg_walk: np.ndarray  # (T-1,)
     yaw_axis0: np.ndarray  # (3,) world z in the body frame of the initial sample
+    use_gauge: bool = True  # heading-gauge prior on sample 0 (dropped when priors are given)
+    prior_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (M,)
+    prior_quat_inv: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # (M, 4)
+    prior_info: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # (M, 3) 1/rad^2
+    prior_k: float = 3.0
+    acc_hat: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # (T-1,) [a]x
+    acc_cross2: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))  # [a]x^T [a]x
 
 
-def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _Problem:
+def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
+                   priors: OrientationPriors | None = None) -> _Problem:
     ts = np.asarray(samples.ts, dtype=np.float64)
     tau = np.diff(ts)
     T = ts.shape[0]
@@ -267,32 +371,46 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams) -> _P
     tau_node[:-1] = tau
     tau_node[-1] = tau[-1]
     w_vprior = tau_node / (p.velocity_time * p.velocity_std**2)
+    extra: dict[str, object] = {}
+    if priors is not None:
+        idx, q_target, info = priors.checked(T)
+        extra = {"use_gauge": False, "prior_index": idx,
+                 "prior_quat_inv": quat.conjugate(q_target), "prior_info": info,
+                 "prior_k": float(priors.huber_k)}
+    acc = np.asarray(samples.acc[:-1], dtype=np.float64)
+    acc_cross2 = -acc[:, :, None] * acc[:, None, :]
+    for k in range(3):
+        acc_cross2[:, k, k] += np.sum(acc * acc, -1)
     return _Problem(
+        acc_hat=hat(acc),
+        acc_cross2=acc_cross2,
         tau=tau,
         gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
               "end": gyro[1:]}[p.gyro_timing],  # (T-1, 3) rate of each step
-        acc=np.asarray(samples.acc[:-1], dtype=np.float64),
+        acc=acc,
         w_motion=w_motion,
         w_vel=1.0 / (p.acc_noise**2 * tau_r),
         w_vprior=w_vprior,
         w_bg_walk=1.0 / (p.gyro_bias_walk**2 * tau_r),
         yaw_axis0=quat.rotate(quat.conjugate(q0), _E3),
+        **extra,  # type: ignore[arg-type]
     )
 
 
 def _residuals(pb: _Problem, st: SmootherState) -> dict[str, np.ndarray]:
-    """Unwhitened residuals of the current state."""
+    """Unwhitened residuals of the current state (and the step rotation vectors ``phi``)."""
     q = st.quat
     phi = pb.tau[:, None] * (pb.gyro - st.gyro_bias[:-1])
-    rel = quat.multiply(quat.conjugate(q[:-1]), q[1:])
-    r_m = quat.to_rotvec(quat.multiply(quat.conjugate(quat.from_rotvec(phi)), rel))
-    a_world = quat.rotate(q[:-1], pb.acc)
+    rel = _qmul(_qconj(q[:-1]), q[1:])
+    r_m = _qlog(_qmul(_qconj(_qexp(phi)), rel))
+    a_world = _qrot(q[:-1], pb.acc)
     r_v = st.velocity[1:] - st.velocity[:-1] - pb.tau[:, None] * G0 * (a_world - _E3)
     return {
         "motion": r_m,
         "phi": phi,
         "vel": r_v,
         "bg_walk": st.gyro_bias[1:] - st.gyro_bias[:-1],
+        "prior": _qlog(_qmul(pb.prior_quat_inv, q[pb.prior_index])),
     }
 
 
@@ -307,121 +425,213 @@ def _huber_cost(z2: np.ndarray, k: float) -> np.ndarray:
     return np.where(z <= k, 0.5 * z2, k * z - 0.5 * k * k)
 
 
+def _sq(a: np.ndarray) -> np.ndarray:
+    """Row-wise squared norms of (N, 3)."""
+    return np.einsum("ij,ij->i", a, a)
+
+
 def _cost(pb: _Problem, st: SmootherState, p: SmootherParams, res=None) -> float:
+    """Robust cost (sum of squared whitened residuals / 2, Huber on velocity and priors)."""
     r = _residuals(pb, st) if res is None else res
-    c = 0.5 * np.sum(pb.w_motion * np.sum(r["motion"] ** 2, -1))
-    c += np.sum(_huber_cost(pb.w_vel * np.sum(r["vel"] ** 2, -1), p.huber_k))
-    c += 0.5 * np.sum(pb.w_vprior * np.sum(st.velocity**2, -1))
-    c += 0.5 * np.sum(pb.w_bg_walk * np.sum(r["bg_walk"] ** 2, -1))
+    c = 0.5 * np.dot(pb.w_motion, _sq(r["motion"]))
+    c += np.sum(_huber_cost(pb.w_vel * _sq(r["vel"]), p.huber_k))
+    c += 0.5 * np.dot(pb.w_vprior, _sq(st.velocity))
+    c += 0.5 * np.dot(pb.w_bg_walk, _sq(r["bg_walk"]))
     c += 0.5 * np.sum(st.gyro_bias[0] ** 2) / p.gyro_bias_std**2
+    if pb.prior_index.size:
+        c += np.sum(_huber_cost(np.sum(pb.prior_info * r["prior"] ** 2, -1), pb.prior_k))
     return float(c)
 
 
-def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams):
-    """Block-tridiagonal Gauss-Newton system: diagonal blocks D (T, n, n), sub-diagonal blocks
-    O (T-1, n, n) (row block t+1, column block t) and gradient g (T, n) = J^T W r."""
+# ----------------------------------------------------------------------------- normal equations
+# The solver orders the unknowns of a sample as (velocity, orientation, bias) instead of the
+# state's (orientation, velocity, bias): with that order every non-zero of H lies within 11 of
+# the diagonal (14 in the state's order, 17 for a dense 9 x 9 block tridiagonal matrix), and
+# a banded Cholesky costs ~ bandwidth^2 per unknown. Band d of the lower storage holds
+# H[j + d, j]; in the solver order a sample's block starts at 9 t.
+
+#: solver position -> state index within a sample's block (v, theta, bg)
+_ORDER = np.array([3, 4, 5, 0, 1, 2, 6, 7, 8])
+#: bandwidth (number of sub-diagonals) of H in the solver order
+KD = 11
+_PV, _PTH, _PBG = 0, 3, 6  # first solver position of v, theta, bg
+
+
+@dataclass
+class NormalEquations:
+    """Gauss-Newton system ``H dx = -grad`` of one iteration.
+
+    Attributes:
+        band: (KD + 1, 9 T) Fortran-ordered LAPACK lower band of ``H`` in the solver order
+            (per sample: velocity, orientation, bias); ``band[d, j] = H[j + d, j]``.
+        grad: (T, 9) gradient ``J^T W r`` in the state order (orientation, velocity, bias).
+    """
+
+    band: np.ndarray
+    grad: np.ndarray
+
+    def solve(self, rhs: np.ndarray, overwrite: bool = False) -> np.ndarray:
+        """Solve ``H x = rhs`` (both (T, 9), state order) by banded Cholesky (LAPACK
+        ``dpbtrf`` / ``dpbtrs``), O(T KD^2). ``overwrite`` lets it factorise ``band`` in place.
+
+        Raises :class:`scipy.linalg.LinAlgError` if ``H`` is not positive definite."""
+        T = rhs.shape[0]
+        factor, info = dpbtrf(self.band, lower=1, overwrite_ab=int(overwrite))
+        if info != 0:
+            raise LinAlgError(f"banded Cholesky failed at row {info}")
+        b = np.ascontiguousarray(rhs[:, _ORDER]).reshape(-1)
+        y, info = dpbtrs(factor, b, lower=1, overwrite_b=1)
+        if info != 0:  # pragma: no cover - only on malformed arguments
+            raise LinAlgError(f"banded solve failed ({info})")
+        x = np.empty((T, BLOCK))
+        x[:, _ORDER] = y.reshape(T, BLOCK)
+        return x
+
+    def dense(self) -> np.ndarray:
+        """``H`` as a dense (9 T, 9 T) matrix in the state order (tests and small T only)."""
+        n = self.band.shape[1]
+        H = np.zeros((n, n))
+        for d in range(self.band.shape[0]):
+            i = np.arange(n - d)
+            H[i + d, i] = self.band[d, : n - d]
+            H[i, i + d] = self.band[d, : n - d]
+        T = n // BLOCK
+        perm = (BLOCK * np.arange(T)[:, None] + np.argsort(_ORDER)[None, :]).reshape(-1)
+        return H[np.ix_(perm, perm)]
+
+
+def _band_view(panel: np.ndarray, d0: int, p_col: int, n: int) -> np.ndarray:
+    """(n, 3, 3) view ``V`` of the band with ``V[t, j, i] = H[row p_col + j + d0 + i - j...]``:
+    entry (i, j) of a 3 x 3 sub-block whose (0, 0) lies in band ``d0`` at solver column
+    ``p_col`` of sample t lands in band ``d0 + i - j`` of column ``p_col + j``; so ``V`` is
+    the sub-block *transposed* (axes: column j, row i). Only for blocks with
+    ``1 <= d0 - 2`` and ``d0 + 2 <= KD`` (no entry outside the band)."""
+    w = KD + 1
+    base = panel[:n].reshape(n, BLOCK * w)[:, p_col * w + d0:]
+    st = panel.strides[0], (w - 1) * panel.strides[2], panel.strides[2]
+    return np.lib.stride_tricks.as_strided(base, shape=(n, 3, 3), strides=st, writeable=True)
+
+
+def _put_lower(panel: np.ndarray, block: np.ndarray, p: int) -> None:
+    """Write the lower triangle of diagonal sub-blocks ``block`` (T, 3, 3) at solver
+    positions p..p+2 (band ``i - j`` of column ``p + j``)."""
+    for j in range(3):
+        panel[:, p + j, 0:3 - j] = block[:, j:, j]
+
+
+#: steps per chunk of the assembly (its temporaries stay in the CPU caches)
+_CHUNK = 4096
+
+
+def _assemble_steps(pb: _Problem, p: SmootherParams, res: dict[str, np.ndarray],
+                    q: np.ndarray, a: int, b: int, panel: np.ndarray, Dth: np.ndarray,
+                    Dbg: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Add the motion and velocity residuals of steps ``a..b-1`` (t -> t+1): their blocks off
+    the diagonal go straight into ``panel``, the diagonal ones into ``Dth`` / ``Dbg`` (T, 3, 3),
+    the gradient into ``g``. Returns the velocity residuals' IRLS information (b - a,)."""
+    sl = slice(a, b)
+    n = b - a
+    sub = panel[a:b]
+    # motion r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg)): dr/dth_t = -Jl^-1(r) E^T,
+    # dr/dbg_t = tau Jl^-1(r) Jr(phi), dr/dth_{t+1} = Jr^-1(r)
+    r_m, phi = res["motion"][sl], res["phi"][sl]
+    jl_inv = left_jacobian_inv(r_m)
+    J0 = np.matmul(jl_inv, _qmat(_qexp(-phi)))  # = -dr/dth_t
+    Jb = np.matmul(jl_inv, right_jacobian(phi))
+    Jb *= pb.tau[sl, None, None]
+    J1 = right_jacobian_inv(r_m)
+    wm = pb.w_motion[sl, None, None]
+    wJ0, wJb, wJ1 = J0 * wm, Jb * wm, J1 * wm
+    J0T, JbT = np.swapaxes(J0, 1, 2), np.swapaxes(Jb, 1, 2)
+    # blocks off the diagonal, through band views V = H[row, col]^T = J_col^T w J_row
+    # (J_th_t = -J0)
+    np.negative(np.matmul(J0T, wJb), out=_band_view(sub, _PBG - _PTH, _PTH, n))  # H[bg, th]
+    np.negative(np.matmul(J0T, wJ1), out=_band_view(sub, BLOCK, _PTH, n))  # H[th', th]
+    np.copyto(_band_view(sub, BLOCK + _PTH - _PBG, _PBG, n), np.matmul(JbT, wJ1))  # H[th', bg]
+    Dth[a:b] += np.matmul(J0T, wJ0)
+    Dth[a + 1:b + 1] += np.matmul(np.swapaxes(J1, 1, 2), wJ1)
+    Dbg[a:b] += np.matmul(JbT, wJb)
+    g[a:b, _TH] -= np.einsum("tki,tk->ti", wJ0, r_m)
+    g[a + 1:b + 1, _TH] += np.einsum("tki,tk->ti", wJ1, r_m)
+    g[a:b, _BG] += np.einsum("tki,tk->ti", wJb, r_m)
+
+    # velocity r = v_{t+1} - v_t - tau g0 (R_t a_t - e3) (Huber via IRLS):
+    # dr/dth_t = tau g0 R_t [a]x = A, dr/dv_t = -I, dr/dv_{t+1} = I;
+    # A^T A = (tau g0)^2 [a]x^T [a]x = (tau g0)^2 (|a|^2 I - a a^T) (R drops out)
+    r_v = res["vel"][sl]
+    w_v = pb.w_vel[sl] * _huber_weights(pb.w_vel[sl] * _sq(r_v), p.huber_k)
+    s = pb.tau[sl] * G0
+    wA = np.matmul(_qmat(q[sl]), pb.acc_hat[sl])
+    wA *= (s * w_v)[:, None, None]
+    np.copyto(_band_view(sub, BLOCK + _PV - _PTH, _PTH, n), np.swapaxes(wA, 1, 2))  # H[v',th]
+    np.negative(wA, out=_band_view(sub, _PTH - _PV, _PV, n))  # H[th_t, v_t] = -w A^T
+    Dth[a:b] += pb.acc_cross2[sl] * (w_v * s * s)[:, None, None]
+    wr_v = w_v[:, None] * r_v
+    g[a:b, _TH] += np.einsum("tki,tk->ti", wA, r_v)
+    g[a:b, _V] -= wr_v
+    g[a + 1:b + 1, _V] += wr_v
+    return w_v
+
+
+def _normal_equations(pb: _Problem, st: SmootherState, p: SmootherParams,
+                      res: dict[str, np.ndarray] | None = None) -> NormalEquations:
+    """Assemble the Gauss-Newton system at ``st`` straight into the banded layout.
+
+    Every sub-block is computed for a chunk of samples at once (batched 3 x 3 products) and
+    written through a strided view of the band (``panel[t, p, d] = band[d, 9 t + p]``, the
+    memory of the Fortran-ordered band). ``res`` are the residuals of ``st`` if already
+    computed (the line search's)."""
     T = st.quat.shape[0]
-    n = BLOCK
-    D = np.zeros((T, n, n))
-    O = np.zeros((T - 1, n, n))
-    g = np.zeros((T, n))
-    res = _residuals(pb, st)
+    res = _residuals(pb, st) if res is None else res
+    panel = np.zeros((T, BLOCK, KD + 1))
+    Dth = np.zeros((T, 3, 3))
+    Dbg = np.zeros((T, 3, 3))
+    g = np.zeros((T, BLOCK))
+    w_v = np.empty(T - 1)
+    for a in range(0, T - 1, _CHUNK):
+        b = min(a + _CHUNK, T - 1)
+        w_v[a:b] = _assemble_steps(pb, p, res, st.quat, a, b, panel, Dth, Dbg, g)
 
-    def pair(terms: list[tuple[int, slice, np.ndarray | float]], r: np.ndarray,
-             w: np.ndarray) -> None:
-        """Add a residual r (T-1, 3) of steps t -> t+1 with information w (T-1,); ``terms``
-        are its non-zero Jacobian sub-blocks (side 0 = sample t, 1 = sample t+1; column
-        slice; (T-1, 3, 3) array or a scalar c meaning c I)."""
-        wc = w[:, None, None]
-        for side1, s1, J1 in terms:
-            g_blk = g[:-1] if side1 == 0 else g[1:]
-            if np.isscalar(J1):
-                g_blk[:, s1] += (J1 * w)[:, None] * r
-            else:
-                g_blk[:, s1] += np.einsum("kmi,km->ki", J1, w[:, None] * r)
-            for side2, s2, J2 in terms:
-                if side1 < side2:
-                    continue  # upper triangle: the transpose of a stored block
-                if side1 == side2:
-                    target = D[:-1] if side1 == 0 else D[1:]
-                else:
-                    target = O
-                if np.isscalar(J1) and np.isscalar(J2):
-                    idx1 = np.arange(s1.start, s1.stop)
-                    idx2 = np.arange(s2.start, s2.stop)
-                    target[:, idx1, idx2] += (J1 * J2) * w[:, None]
-                elif np.isscalar(J1):
-                    target[:, s1, s2] += (J1 * wc) * J2
-                elif np.isscalar(J2):
-                    target[:, s1, s2] += (J2 * wc) * np.swapaxes(J1, 1, 2)
-                else:
-                    target[:, s1, s2] += np.swapaxes(J1, 1, 2) @ (wc * J2)
+    if pb.use_gauge:  # heading gauge on sample 0
+        u = pb.yaw_axis0
+        Dth[0] += np.outer(u, u) / p.yaw_prior_std**2
+    if pb.prior_index.size:  # absolute-orientation priors r = Log(target^-1 q_i), Huber
+        r_p = res["prior"]
+        info = pb.prior_info * _huber_weights(np.sum(pb.prior_info * r_p**2, -1),
+                                              pb.prior_k)[:, None]
+        J = right_jacobian_inv(r_p)
+        np.add.at(g[:, _TH], pb.prior_index, np.einsum("kmi,km->ki", J, info * r_p))
+        np.add.at(Dth, pb.prior_index, np.einsum("kmi,km,kmj->kij", J, info, J))
+    walk = np.zeros(T)
+    walk[:-1] += pb.w_bg_walk
+    walk[1:] += pb.w_bg_walk
+    walk[0] += 1.0 / p.gyro_bias_std**2  # prior on the initial bias
+    for k in range(3):
+        Dbg[:, k, k] += walk
+    _put_lower(panel, Dth, _PTH)
+    _put_lower(panel, Dbg, _PBG)
+    dv = pb.w_vprior.copy()
+    dv[:-1] += w_v
+    dv[1:] += w_v
+    panel[:, _PV:_PV + 3, 0] = dv[:, None]  # H[v_t, v_t] = dv I
+    panel[:-1, _PV:_PV + 3, BLOCK] = -w_v[:, None]  # H[v_t+1, v_t] = -w I
+    panel[:-1, _PBG:_PBG + 3, BLOCK] = -pb.w_bg_walk[:, None]  # H[bg_t+1, bg_t]
 
-    # motion residual r = Log(E^T R_t^T R_{t+1}), E = Exp(tau (w - bg))
-    r_m = res["motion"]
-    Jinv = _jr_inv(r_m)
-    Rr_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(r_m)), -1, -2)
-    E_T = np.swapaxes(quat.to_matrix(quat.from_rotvec(res["phi"])), -1, -2)
-    JR = Jinv @ Rr_T
-    pair([(0, _TH, -(JR @ E_T)),
-          (0, _BG, (JR @ _jr(res["phi"])) * pb.tau[:, None, None]),
-          (1, _TH, Jinv)], r_m, pb.w_motion)
-
-    # velocity residual r = v_{t+1} - v_t - tau g0 (R_t a_t - e3)  (Huber via IRLS)
-    r_v = res["vel"]
-    w_v = pb.w_vel * _huber_weights(pb.w_vel * np.sum(r_v**2, -1), p.huber_k)
-    R = quat.to_matrix(st.quat[:-1])
-    pair([(0, _TH, (pb.tau * G0)[:, None, None] * (R @ _hat(pb.acc))),
-          (0, _V, -1.0),
-          (1, _V, 1.0)], r_v, w_v)
-
-    # gyro bias random walk
-    pair([(0, _BG, -1.0), (1, _BG, 1.0)], res["bg_walk"], pb.w_bg_walk)
-
-    # unary priors: velocity, initial gyro bias, heading gauge
-    idx = np.arange(3, 6)
-    D[:, idx, idx] += pb.w_vprior[:, None]
+    # gradient of the priors and the bias walk
     g[:, _V] += pb.w_vprior[:, None] * st.velocity
-    idx = np.arange(6, 9)
-    D[0, idx, idx] += 1.0 / p.gyro_bias_std**2
+    wr_b = pb.w_bg_walk[:, None] * res["bg_walk"]
+    g[:-1, _BG] -= wr_b
+    g[1:, _BG] += wr_b
     g[0, _BG] += st.gyro_bias[0] / p.gyro_bias_std**2
-    u = pb.yaw_axis0
-    D[0, _TH, _TH] += np.outer(u, u) / p.yaw_prior_std**2
-    return D, O, g
-
-
-def to_banded(D: np.ndarray, O: np.ndarray) -> np.ndarray:
-    """LAPACK lower banded storage ``ab[d, j] = H[j + d, j]`` of the symmetric block-tridiagonal
-    matrix with diagonal blocks ``D`` (T, n, n) and sub-diagonal blocks ``O`` (T-1, n, n)
-    (``O[t]`` = rows of block t+1, columns of block t). Shape ``(2 n, T n)``: memory and time
-    O(T n^2)."""
-    T, n, _ = D.shape
-    # column c of block t holds rows c..2n-1 of the stacked [D_t; O_t] (2n, n) panel;
-    # ab[d, t n + c] = panel[t, c + d, c] is the (-d)-th diagonal of the panel
-    panel = np.zeros((T, 2 * n, n))
-    panel[:, :n] = D
-    panel[:-1, n:] = O
-    ab = np.zeros((2 * n, T, n))
-    for d in range(2 * n):
-        diag = np.diagonal(panel, offset=-d, axis1=1, axis2=2)  # (T, min(n, 2n - d))
-        ab[d, :, : diag.shape[1]] = diag
-    return ab.reshape(2 * n, T * n)
-
-
-def solve_block_tridiagonal(D: np.ndarray, O: np.ndarray, g: np.ndarray) -> np.ndarray:
-    """Solve ``H x = g`` for the symmetric positive-definite block-tridiagonal ``H`` (see
-    :func:`to_banded`) by banded Cholesky, O(T n^3). Returns ``x`` shaped like ``g`` (T, n)."""
-    T, n, _ = D.shape
-    ab = to_banded(D, O)
-    factor = cholesky_banded(ab, lower=True, check_finite=False)
-    x = cho_solve_banded((factor, True), g.reshape(-1), check_finite=False)
-    return x.reshape(T, n)
+    # (T 9, KD + 1) C order is the (KD + 1, 9 T) Fortran-ordered band LAPACK reads
+    return NormalEquations(band=panel.reshape(T * BLOCK, KD + 1).T, grad=g)
 
 
 def _retract(st: SmootherState, dx: np.ndarray, step: float) -> SmootherState:
-    dq = quat.from_rotvec(step * dx[:, _TH])
+    q = _qmul(st.quat, _qexp(step * dx[:, _TH]))
+    q /= np.sqrt(np.einsum("ij,ij->i", q, q))[:, None]
     return SmootherState(
-        quat=quat.normalize(quat.multiply(st.quat, dq)),
+        quat=q,
         velocity=st.velocity + step * dx[:, _V],
         gyro_bias=st.gyro_bias + step * dx[:, _BG],
     )
@@ -435,10 +645,13 @@ class Smoother:
         q0: (4,) initial orientation wxyz body -> world (tilt from the accelerometer).
         params: :class:`SmootherParams` (defaults: the project's one setting).
         q_init: optional (T, 4) initial trajectory (default: gyro integration from ``q0``).
+        priors: optional :class:`OrientationPriors` (absolute orientations at some samples,
+            e.g. from the camera); when given, the heading-gauge prior is dropped.
     """
 
     def __init__(self, samples: ImuSamples, q0: np.ndarray,
-                 params: SmootherParams | None = None, q_init: np.ndarray | None = None) -> None:
+                 params: SmootherParams | None = None, q_init: np.ndarray | None = None,
+                 priors: OrientationPriors | None = None) -> None:
         self.params = params or SmootherParams()
         self.params.validate()
         T = len(samples)
@@ -449,18 +662,24 @@ class Smoother:
         if np.any(np.diff(samples.ts) <= 0):
             raise DataError(samples.source, "timestamps must be strictly increasing")
         q0 = quat.normalize(np.asarray(q0, dtype=np.float64))
-        self._pb = _build_problem(samples, q0, self.params)
+        self._pb = _build_problem(samples, q0, self.params, priors)
         if q_init is None:
             from core.integration import integrate
 
             qi = np.asarray(integrate(samples, q0), dtype=np.float64)
         else:
             qi = quat.normalize(np.asarray(q_init, dtype=np.float64))
+        if qi.shape != (T, 4) or not np.isfinite(qi).all():
+            raise DataError("q_init", f"initial trajectory must be ({T}, 4) finite, got "
+                            f"{qi.shape}")
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
-        self.cost_history: list[float] = [_cost(self._pb, self.state, self.params)]
+        self._res = _residuals(self._pb, self.state)  # residuals of self.state
+        self.cost_history: list[float] = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
+        #: wall seconds spent so far in assembly, factorisation + solve, and line search
+        self.timings: dict[str, float] = {"assembly": 0.0, "solve": 0.0, "line_search": 0.0}
 
     @property
     def trajectory(self) -> np.ndarray:
@@ -470,24 +689,34 @@ class Smoother:
     def step(self) -> float:
         """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
         p = self.params
-        D, O, g = _normal_equations(self._pb, self.state, p)
+        t0 = time.perf_counter()
+        ne = _normal_equations(self._pb, self.state, p, self._res)
+        t1 = time.perf_counter()
         try:
-            dx = solve_block_tridiagonal(D, O, -g)
+            dx = ne.solve(-ne.grad, overwrite=True)
         except LinAlgError as err:  # pragma: no cover - the priors keep H positive definite
             raise EstimationError(
                 f"smoother: normal equations not positive definite ({err})") from err
+        t2 = time.perf_counter()
+        self.timings["assembly"] += t1 - t0
+        self.timings["solve"] += t2 - t1
         c0 = self.cost_history[-1]
         step = 1.0
-        for _ in range(8):
-            trial = _retract(self.state, dx, step)
-            c = _cost(self._pb, trial, p)
-            if np.isfinite(c) and c <= c0:
-                break
-            step *= 0.5
-        else:
-            self.converged = True
-            return c0
+        try:
+            for _ in range(8):
+                trial = _retract(self.state, dx, step)
+                res = _residuals(self._pb, trial)
+                c = _cost(self._pb, trial, p, res)
+                if np.isfinite(c) and c <= c0:
+                    break
+                step *= 0.5
+            else:
+                self.converged = True
+                return c0
+        finally:
+            self.timings["line_search"] += time.perf_counter() - t2
         self.state = trial
+        self._res = res
         self.iterations += 1
         self.cost_history.append(c)
         if (c0 - c) <= p.tol * max(c0, 1e-300):
@@ -517,13 +746,11 @@ def smooth(samples: ImuSamples, q0: np.ndarray, params: SmootherParams | None = 
     return Smoother(samples, q0, params).run()
 
 
-def run_estimator(samples: ImuSamples, q0: np.ndarray, options) -> object:
-    """Registry adapter (:mod:`core.estimators`): ``options`` is an ``EstimateOptions``;
-    ``iters`` / ``tol`` map to ``max_iterations`` / ``tol`` and ``extra`` holds
-    :class:`SmootherParams` fields. Returns an ``EstimateResult``."""
+def run_estimator(samples: ImuSamples, q0: np.ndarray, options: EstimateOptions
+                  ) -> EstimateResult:
+    """Registry adapter (:mod:`core.estimators`): ``iters`` / ``tol`` of ``options`` map to
+    ``max_iterations`` / ``tol`` and ``extra`` holds :class:`SmootherParams` fields."""
     import dataclasses
-
-    from core.estimators import EstimateResult
 
     names = {f.name for f in dataclasses.fields(SmootherParams)}
     changes: dict[str, object] = {}

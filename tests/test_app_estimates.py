@@ -103,7 +103,11 @@ def test_refine_with_camera_calls_core_vision_or_says_it_is_missing(state):
     wait_for(lambda: CAMERA in state.all_estimates(), 240, "the camera-aided estimate")
     est = state.estimates.get(CAMERA)
     assert est.frame_rotations.shape == (len(state.dataset.camera), 3, 3)
-    assert set(state.metrics()["rows"]) == {PGD, SMOOTHER, CAMERA}
+    rows = state.metrics()["rows"]
+    assert set(rows) == {PGD, SMOOTHER, CAMERA}
+    assert est.refinement is not None and "time offset" in state.estimates.status[CAMERA]
+    if est.refinement.accepted:  # the frames fix the yaw the IMU cannot see
+        assert rows[CAMERA].mae_deg["yaw"] < rows[SMOOTHER].mae_deg["yaw"]
     assert state.estimate_source == CAMERA
     wait_for(lambda: state._stitched_source == CAMERA, 10, "restitch with the camera")
     k = len(state.dataset.camera) // 3

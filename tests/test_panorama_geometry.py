@@ -19,7 +19,7 @@ from core.panorama import (
     make_camera,
     make_projection,
 )
-from core.panorama.stitcher import Box
+from core.panorama.regions import Box
 
 
 def _R(roll_deg: float = 0.0, pitch_deg: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
@@ -32,7 +32,7 @@ def _uniform_frame(cam, value: int = 200) -> np.ndarray:
 
 # --- camera ---------------------------------------------------------------------------------
 
-def test_pinhole_intrinsics_follow_the_issue_formulas():
+def test_pinhole_intrinsics_follow_the_field_of_view_formulas():
     c = PinholeCamera()
     assert (c.width, c.height) == (320, 240)
     assert c.fx == pytest.approx(160 / math.tan(math.radians(30)))
