@@ -186,8 +186,8 @@ class AppState:
             opt = self.optimizer
             self.estimates = BackgroundEstimates(
                 ds.samples, ds.q0, on_update=self._on_background,
-                wait_for=lambda: opt.compile_seconds is not None
-                or opt.snapshot.status == "error")
+                wait_for=lambda: self.page_served.is_set() and (
+                    opt.compile_seconds is not None or opt.snapshot.status == "error"))
             self.estimates.start_smoother()
             self.stitcher = None
             if ds.camera is not None and len(ds.camera) > 0:
