@@ -136,3 +136,37 @@ def test_frame_inspection_outlines_the_frame_where_its_axis_lands(state):
     assert info["error_deg"] is not None and 0.0 < info["error_deg"] < 30.0
     state.step(+1)
     assert state.frame_inspection()["index"] == 41
+
+
+def test_the_3d_surface_follows_the_projection_and_the_panorama(state):
+    """The viser side without a browser: the sphere's GLB is a sphere for the spherical
+    projection and the cylinder for the cylindrical one, its texture the panorama so far."""
+    import socket
+
+    from test_browser_panorama import _glb_mesh
+
+    from app.scene import SPHERE_RADIUS
+    from app.server import ImuPanoramaApp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    app = ImuPanoramaApp(state, port=port)
+    try:
+        state.stitch_all()
+        assert state.stitcher.wait_idle(60)
+        app.refresh({"sphere"})
+        pos, uv, tex = _glb_mesh(app.scene.sphere.glb_data)
+        np.testing.assert_allclose(np.linalg.norm(pos, axis=1), SPHERE_RADIUS, rtol=1e-5)
+        assert tex.shape[1] == 2 * tex.shape[0] and tex.std() > 10.0
+        state.set_projection("cylindrical")
+        assert state.stitcher.wait_idle(60)
+        app.refresh({"sphere"})
+        assert app.scene.sphere_projection == "cylindrical"
+        pos, uv, tex = _glb_mesh(app.scene.sphere.glb_data)
+        np.testing.assert_allclose(np.hypot(pos[:, 0], pos[:, 1]), SPHERE_RADIUS, rtol=1e-5)
+        assert np.abs(pos[:, 2]).max() > 1.5  # +-60 deg of a cylinder of radius 3: +-5.2
+        app.panorama_panel.on_sphere(False)
+        assert not app.scene.sphere.visible
+    finally:
+        app.stop()  # also closes the state (the fixture's close is then a no-op)
