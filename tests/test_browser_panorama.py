@@ -194,3 +194,33 @@ def test_estimate_selector_changes_the_rig_the_metrics_and_the_panorama(app, pag
     page.get_by_label("Estimate", exact=True).click()
     page.get_by_role("option", name=PGD, exact=True).click()
     wait_for(lambda: st.estimate_name == PGD, 10, "back to PGD")
+
+
+def test_refine_with_camera_adds_the_camera_aided_estimate(app, page):
+    from app.estimates import CAMERA, vision_available
+
+    if not vision_available():
+        pytest.skip("core.vision is not in this build")
+    st = app.state
+    wait_for(lambda: SMOOTHER in st.all_estimates(), 60, "the background smoother")
+    button(page, "Refine with camera").click()
+    wait_for(lambda: CAMERA in st.all_estimates(), 240, "the camera-aided estimate")
+    metrics = page.get_by_text("vs VICON (deg)").first.locator("xpath=ancestor::table[1]")
+    wait_for(lambda: CAMERA in metrics.inner_text(), 20, "its metrics row")
+    page.get_by_label("Estimate", exact=True).click()
+    page.get_by_role("option", name=CAMERA, exact=True).click()
+    wait_for(lambda: st.estimate_source == CAMERA, 10, "the selection")
+    wait_for(lambda: f"{CAMERA} (shown)" in metrics.inner_text().replace("\n", " "), 20,
+             "the metrics to mark it")
+    rows = st.metrics()["rows"]
+    est = st.estimates.get(CAMERA)
+    if est.refinement.accepted:  # the estimate moves onto VICON (yaw is what the camera fixes)
+        assert rows[CAMERA].mae_deg["yaw"] < rows[SMOOTHER].mae_deg["yaw"]
+    # the frames are placed with the refinement's own rotations (time offset, R_body_cam)
+    st.stitch_all()
+    assert st.stitcher.wait_idle(60)
+    k = len(st.dataset.camera) // 2
+    np.testing.assert_allclose(st.stitcher.frame_rotation(k), est.frame_rotations[k])
+    page.get_by_label("Estimate", exact=True).click()
+    page.get_by_role("option", name=PGD, exact=True).click()
+    wait_for(lambda: st.estimate_name == PGD, 10, "back to PGD")
