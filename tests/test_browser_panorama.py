@@ -191,6 +191,10 @@ def test_estimate_selector_changes_the_rig_the_metrics_and_the_panorama(app, pag
     # the plots carry both estimates
     yaw = app.plots.rpy["yaw"].data
     assert np.isfinite(yaw[1]).any() and np.isfinite(yaw[2]).any()
+    for series in yaw[1:-1]:  # unwrapped: no +-180 deg jumps (the last series is "now")
+        ok = np.isfinite(series)
+        if ok.sum() > 1:
+            assert np.abs(np.diff(series[ok])).max() < 90.0
     page.get_by_label("Estimate", exact=True).click()
     page.get_by_role("option", name=PGD, exact=True).click()
     wait_for(lambda: st.estimate_name == PGD, 10, "back to PGD")
