@@ -62,7 +62,8 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                    + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,
                    help="maximum iterations (default: the method's own; PGD 200)")
-    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", metavar="RATE", type=float,
+                   default=None,
                    help="PGD step size (--lr is the short spelling; default: the method's "
                    "own, PGD 0.02)")
     p.add_argument("--tol", type=float, default=None,
@@ -384,7 +385,8 @@ def _write_plots(args: argparse.Namespace, inp: Inputs, res: Any, integ: Any,
                          title=f"{Path(inp.source).name}: {res.method}")
     plots.save_figure(fig, args.plot, force=args.force)
     fig = plots.plot_cost(res.cost_history if len(res.cost_history) else [res.final_cost],
-                          res.term_history, title=f"{res.method} cost")
+                          res.term_history, title=f"{res.method} cost",
+                          iterations=res.info.get("cost_history_iterations"))
     plots.save_figure(fig, plots.cost_plot_path(args.plot), force=args.force)
 
 
