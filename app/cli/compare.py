@@ -19,6 +19,11 @@ Metrics (all math in :mod:`core.evaluation`):
   and total errors have no reference and are not meaningful; only inclination is.
 * wall time of the estimate, seconds.
 
+Sets with a camera file (``cam/camN.p``) also get a ``smoother + camera`` row
+(:func:`core.vision.camera_aided_estimate`: the smoother refined by the frames; its time
+includes the smoother's), with the refinement's report block in the JSON; ``--no-camera``
+leaves it out.
+
 Outputs: a markdown table per set and a table of means per data source (``--out``), the same
 numbers as JSON (``--json``) and a PNG bar chart (``--plot``). Existing outputs are never
 overwritten without ``--force`` (checked before any work starts).
