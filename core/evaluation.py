@@ -115,7 +115,8 @@ def match_vicon(
         quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
     rots = np.asarray(vicon.rots, dtype=np.float64)
     vts = np.asarray(vicon.ts, dtype=np.float64) - float(clock_offset)
-    if rots.ndim != 3 or rots.shape[1:] != (3, 3) or rots.shape[0] != vts.shape[0]:
+    if rots.ndim != 3 or rots.shape[1:] != (3, 3) or vts.ndim != 1 \
+            or rots.shape[0] != vts.shape[0]:
         raise DataError(vicon.source, f"expected rots (M, 3, 3) matching ts (M,), got "
                         f"{rots.shape} and {vts.shape}")
     finite = np.isfinite(vts) & np.isfinite(rots).all(axis=(1, 2))
