@@ -13,9 +13,9 @@ bounded in count and time, and every client disconnects by itself.
   with a red notification to the uploading tab; the dataset stays; nothing runs;
 - exports: never overwrite; disk full / read-only directory reported, no partial file, no
   temporary file left; the download still reaches the tab that clicked;
-- load (``slow``, 60 s): 10 clients connected while the optimiser runs and the timeline
+- load (``slow``, 60 s): 10 clients connected while the optimizer runs and the timeline
   plays; two of them change the learning rate and scrub concurrently. GUI actions are
-  answered within 1 s, memory stays flat, the optimiser's state stays consistent (cost history
+  answered within 1 s, memory stays flat, the optimizer's state stays consistent (cost history
   one record per iteration, unit-norm finite estimate, one learning rate everywhere), and
   after the clients leave no thread or file descriptor is left behind.
 """
@@ -532,7 +532,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
 
     async def one_round(seconds: float, actions: bool, tail: float = 0.0
                         ) -> list[WireClient]:
-        """``seconds`` with the optimiser running, then ``tail`` seconds with it paused
+        """``seconds`` with the optimizer running, then ``tail`` seconds with it paused
         (clients, playback and actions go on: memory must then stay flat)."""
         clients = [await WireClient(app.port, f"c{i}").connect() for i in range(N_CLIENTS)]
         a, b, watcher = clients[0], clients[1], clients[2]
@@ -682,7 +682,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
         assert v.max() < 1.0, f"{k}: slowest {v.max():.3f} s"
     assert stats["lost_scrubs"] == 0, f"{stats['lost_scrubs']} scrubs were not applied"
     assert stats["lost_lr"] == 0, f"{stats['lost_lr']} learning-rate changes were not applied"
-    # --- the optimiser really ran, and kept one consistent state
+    # --- the optimizer really ran, and kept one consistent state
     assert state.snapshot.iteration > it0 + 100
     assert all(b >= a for a, b in zip(stats["iterations"], stats["iterations"][1:],
                                       strict=False))
@@ -694,7 +694,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     assert state.snapshot.status != "diverged", state.snapshot.message
     # --- memory. While optimising, the cost history grows with the iterations (one record
     # per iteration, kept for the cost plot): bounded by the iteration count, not by time.
-    # With the optimiser paused (clients, playback, scrubbing and LR changes going on) the
+    # With the optimizer paused (clients, playback, scrubbing and LR changes going on) the
     # resident size must stay flat.
     rss, tail = np.asarray(stats["rss"]), np.asarray(stats["rss_tail"])
     assert rss.size >= 50 and tail.size >= 10
@@ -704,7 +704,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
           f"({1e3 * growth / max(iters, 1):.2f} MB per 1000); paused tail {tail[0]:.0f} -> "
           f"{tail[-1]:.0f} MB")
     assert growth < 100.0, f"RSS grew by {growth:.0f} MB while optimising"
-    assert float(tail.max() - tail[:3].mean()) < 15.0, f"RSS grows with the optimiser " \
+    assert float(tail.max() - tail[:3].mean()) < 15.0, f"RSS grows with the optimizer " \
         f"paused: {tail.tolist()}"
     # --- nothing left behind by 10 connections
     time.sleep(1.0)
