@@ -259,9 +259,11 @@ class OptimizerWorker:
 
     @property
     def busy(self) -> bool:
+        """A run is in progress (not paused, done, diverged or reset)."""
         return self._running
 
     def close(self) -> None:
+        """Stop the worker thread after its current call (see :meth:`join`)."""
         with self._lock:
             self._closed = True
             self._running = False
