@@ -1,0 +1,80 @@
+"""Robustness of the camera-aided estimate beyond the development rig (see
+benchmarks/bench_vision_robustness.py).
+
+The one miss of that matrix: a fast spin beyond the gyro range (``make_rig(saturation=True)``,
+the held gyro loses ~50 deg of yaw). The frames across the spin do not match (35 deg per frame),
+so the chain of sequential pairs breaks and the fused heading after the spin keeps the IMU's
+error; the loop closures that would fix it exist in the frames (pairs chosen with the true
+rotations match), but the loop candidates are chosen with the corrected orientations, whose
+heading after the spin is ~50 deg off, far outside the 27-deg overlap window, so none of the
+chosen candidates matches.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from core import quaternion as Q
+from core.calibration import calibrate
+from core.initial import initial_orientation
+from core.panorama.camera import PinholeCamera
+from core.synthetic import make_rig
+from core.vision import RefineParams, camera_aided_estimate
+from core.vision.features import detect_features
+from core.vision.pairs import PairParams, select_pairs
+from core.vision.relative import MatchParams, frame_rays, match_pairs
+
+
+@pytest.fixture(scope="module")
+def spin_rig():
+    """8 s, ideal 12 Hz camera (no blur: the spin alone breaks the chain), a 600 deg/s spin
+    at ~5.75 s beyond the 400 deg/s gyro range."""
+    rig = make_rig(9, duration_s=8.0, world_image="forest_slope_1k.jpg", saturation=True,
+                   camera_preset="ideal", camera_rate_hz=12.0)
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    held = rig.gyro_saturated.any(axis=1)
+    after = samples.ts > samples.ts[held].max() + 0.3
+    return rig, samples, after
+
+
+def _yaw_error_deg(q: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    e = np.degrees(Q.to_euler_zyx(q)[:, 2] - Q.to_euler_zyx(truth)[:, 2])
+    return np.abs((e + 180.0) % 360.0 - 180.0)
+
+
+def test_spin_loops_exist_in_the_frames(spin_rig):
+    """The precondition of the xfail below: the spin rig loses tens of degrees of yaw in the
+    IMU, and loop-closure pairs chosen with the TRUE camera rotations do match (so a pair
+    selection that does not trust the post-spin heading could fix it)."""
+    rig, samples, after = spin_rig
+    assert rig.gyro_saturated.any()
+    cam, model = rig.camera, PinholeCamera()
+    fs = detect_features(cam.frames, cam.ts)
+    R = rig.camera_rotations_at(cam.ts)
+    ps = select_pairs(R, cam.ts, fs.usable, model, PairParams(), loops=True)
+    loops = ps.ij[ps.loop]
+    t_spin = samples.ts[rig.gyro_saturated.any(axis=1)].min()
+    across = loops[(cam.ts[loops[:, 0]] < t_spin) & (cam.ts[loops[:, 1]] > t_spin)]
+    matched = match_pairs(fs, frame_rays(fs, model), across, R, cam.ts, model, MatchParams(),
+                          base_radius_px=math.inf, seed=1)
+    assert len(matched) >= 5, f"{len(matched)} of {len(across)} loop pairs across the spin"
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "core/vision/refine.py _Run.fusion chooses loop candidates with the fused orientations; "
+    "after a saturated spin the chain of sequential pairs is broken and their heading is "
+    "~50 deg off, so the candidates look at other places and none matches (0 loops); the "
+    "heading error stays"))
+def test_camera_recovers_the_heading_lost_in_a_saturated_spin(spin_rig):
+    rig, samples, after = spin_rig
+    truth = Q.slerp(rig.truth.ts, rig.truth.quat, samples.ts)
+    cae = camera_aided_estimate(samples, rig.camera, q0=initial_orientation(samples),
+                                params=RefineParams(guard=False))
+    imu_err = float(np.median(_yaw_error_deg(cae.imu_only.quat, truth)[after]))
+    assert imu_err > 20.0  # the problem is there (holds today)
+    cam_err = float(np.median(_yaw_error_deg(cae.result.quat, truth)[after]))
+    assert cam_err < 2.0, (f"yaw error after the spin: IMU-only {imu_err:.1f} deg, with the "
+                           f"camera {cam_err:.1f} deg ({cae.refinement.loop_closures} loops)")
