@@ -278,7 +278,8 @@ def main() -> None:
           " ".join(f"{x:.1f}" for x in os.getloadavg()))
     print("\nreasons:")
     for r in results:
-        print(f"  {r['case']}: {'accepted' if r['accepted'] else 'REJECTED'}: {r['reason']}")
+        print(f"  {r['case']}: {'accepted' if r['accepted'] else 'REJECTED'}: {r['reason']} "
+              f"(VICON clock offset used: {r['vicon_clock_offset_s'] * 1e3:+.0f} ms, true 0)")
     bad = [r for r in results if r["misses"]]
     print(f"\n{len(bad)} of {len(results)} cases miss a target "
           f"(yaw<={YAW_TARGET_DEG}, rp<={RP_TARGET_DEG} vs VICON, PSNR within {PSNR_GAP_DB} dB "

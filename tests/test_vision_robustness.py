@@ -78,3 +78,19 @@ def test_camera_recovers_the_heading_lost_in_a_saturated_spin(spin_rig):
     cam_err = float(np.median(_yaw_error_deg(cae.result.quat, truth)[after]))
     assert cam_err < 2.0, (f"yaw error after the spin: IMU-only {imu_err:.1f} deg, with the "
                            f"camera {cam_err:.1f} deg ({cae.refinement.loop_closures} loops)")
+
+
+def test_long_camera_delay_in_another_world_is_recovered():
+    """Outside the webcam preset's 20-60 ms: a 150 ms late camera, 3 deg misalignment, another
+    world (the benchmark's delay_p150 case, shortened): the offset within 10 ms (the smoother's
+    3.5 ms gyro delay included) and the camera rotation within 0.6 deg."""
+    rig = make_rig(2, duration_s=10.0, world_image="empty_warehouse_01_1k.jpg",
+                   camera_delay_s=0.150, camera_misalignment_deg=3.0, camera_exposure_s=0.0,
+                   low_texture=False)
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    cae = camera_aided_estimate(samples, rig.camera, q0=initial_orientation(samples),
+                                params=RefineParams(guard=False, loop_closures=False))
+    ref = cae.refinement
+    assert abs(ref.time_offset_s - rig.camera_time_offset_s) < 0.010, ref.reason
+    err = Q.to_rotvec(Q.from_matrix((ref.R_body_cam @ rig.R_body_cam.T)[None]))[0]
+    assert math.degrees(float(np.linalg.norm(err))) < 0.6
