@@ -2,7 +2,8 @@
 benchmarks/bench_vision_robustness.py).
 
 The one miss of that matrix: a fast spin beyond the gyro range (``make_rig(saturation=True)``,
-the held gyro loses ~50 deg of yaw). The frames across the spin do not match (35 deg per frame),
+the held gyro loses ~50 deg of yaw). The frames across the spin do not match (35-50 deg
+per frame at 17-12 Hz),
 so the chain of sequential pairs breaks and the fused heading after the spin keeps the IMU's
 error; the loop closures that would fix it exist in the frames (pairs chosen with the true
 rotations match), but the loop candidates are chosen with the corrected orientations, whose
