@@ -1,14 +1,13 @@
 """Robustness of the camera-aided estimate beyond the development rig (see
 benchmarks/bench_vision_robustness.py).
 
-The one miss of that matrix: a fast spin beyond the gyro range (``make_rig(saturation=True)``,
-the held gyro loses ~50 deg of yaw). The frames across the spin do not match (35-50 deg
-per frame at 17-12 Hz),
-so the chain of sequential pairs breaks and the fused heading after the spin keeps the IMU's
-error; the loop closures that would fix it exist in the frames (pairs chosen with the true
-rotations match), but the loop candidates are chosen with the corrected orientations, whose
-heading after the spin is ~50 deg off, far outside the 27-deg overlap window, so none of the
-chosen candidates matches.
+A fast spin beyond the gyro range (``make_rig(saturation=True)``, the held gyro loses ~50 deg
+of yaw): the frames across the spin do not match (35-50 deg per frame at 17-12 Hz), so the
+chain of sequential pairs breaks; loop candidates chosen with the fused heading after the
+spin (~50 deg off, far outside the 27-deg overlap window) would not match. ``core.vision.bridge``
+searches the heading of the segment after the break (hypotheses every 15 deg, loop pairs
+across the break matched unguided) and the fusion releases the IMU factors over the held
+samples, so the loop closures set the heading.
 """
 
 from __future__ import annotations
@@ -64,12 +63,9 @@ def test_spin_loops_exist_in_the_frames(spin_rig):
     assert len(matched) >= 5, f"{len(matched)} of {len(across)} loop pairs across the spin"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "core/vision/refine.py _Run.fusion chooses loop candidates with the fused orientations; "
-    "after a saturated spin the chain of sequential pairs is broken and their heading is "
-    "~50 deg off, so the candidates look at other places and none matches (0 loops); the "
-    "heading error stays"))
 def test_camera_recovers_the_heading_lost_in_a_saturated_spin(spin_rig):
+    """The final trajectory (after the smoother with the frame priors), not only the frame
+    nodes: its heading after the spin within 2 deg of the truth (IMU-only: > 20 deg off)."""
     rig, samples, after = spin_rig
     truth = Q.slerp(rig.truth.ts, rig.truth.quat, samples.ts)
     cae = camera_aided_estimate(samples, rig.camera, q0=initial_orientation(samples),

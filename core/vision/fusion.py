@@ -19,6 +19,12 @@ standard deviations; right perturbation ``R_n <- R_n Exp(d_n)``, body frame):
   not), std ``tilt_std``;
 * gauge: the heading of the first node stays the IMU's (std 1e-4 rad on ``R_0^T e3 . d_0``).
 
+Where the gyro saturated (``held``: node intervals with clipped or held gyro samples, see
+:func:`.bridge.held_intervals`) the IMU relative rotation is wrong by up to tens of degrees:
+those IMU factors get the std ``held_std_rad`` instead, so vision pairs (loop closures across
+a spin) set the rotation there; without vision across, the released factors alone still
+carry the IMU's rotation (the problem stays well posed).
+
 Gauss-Newton on SO(3)^K: the normal equations (3K unknowns; loop closures make them
 non-banded) are assembled as a sparse matrix and solved by sparse LU
 (:func:`scipy.sparse.linalg.spsolve`; K = 600 -> 1800 unknowns, a few ms per iteration).
@@ -63,6 +69,9 @@ class FusionParams:
         vision_floor_deg: smallest standard deviation of a vision pair, degrees. Default 0.01.
         tilt_std_deg: std of the per-frame tilt prior, degrees. Default 0.5.
         cauchy_k: Cauchy scale of the vision factors, in standard deviations. Default 3.
+        held_std_rad: std of the IMU factors over node intervals with saturated (held or
+            clipped) gyro samples, rad. Default 1.0 (released: a loop closure across a spin
+            moves the heading by tens of degrees against it at no noticeable cost).
         iterations: Gauss-Newton iterations at most. Default 8.
         tol_deg: stop when the largest update is below this, degrees. Default 1e-4.
     """
@@ -75,6 +84,7 @@ class FusionParams:
     vision_floor_deg: float = 0.01
     tilt_std_deg: float = 0.5
     cauchy_k: float = 3.0
+    held_std_rad: float = 1.0
     iterations: int = 8
     tol_deg: float = 1e-4
 
@@ -182,8 +192,8 @@ def _between(R: np.ndarray, i: np.ndarray, j: np.ndarray, M: np.ndarray):
 
 def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndarray,
                          pairs: list[PairRotation], node_of_frame: np.ndarray,
-                         R_body_cam: np.ndarray, params: FusionParams | None = None
-                         ) -> FusionResult:
+                         R_body_cam: np.ndarray, params: FusionParams | None = None,
+                         held: np.ndarray | None = None) -> FusionResult:
     """Rotation averaging of the frame graph (see the module docstring).
 
     Args:
@@ -195,6 +205,8 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
         node_of_frame: (F,) node index of each frame (-1: no node).
         R_body_cam: (3, 3) camera -> body rotation.
         params: :class:`FusionParams`.
+        held: (K-1,) bool per consecutive node interval, True where the gyro saturated: its
+            IMU factor gets the std ``params.held_std_rad`` (default: none).
     """
     p = params or FusionParams()
     K = R_init.shape[0]
@@ -205,6 +217,8 @@ def fuse_frame_rotations(R_init: np.ndarray, node_ts: np.ndarray, R_imu: np.ndar
     M_imu = np.swapaxes(R_imu[ii], 1, 2) @ R_imu[jj]
     tau = np.maximum(np.diff(node_ts), 1e-4)
     w_imu = 1.0 / (p.imu_rw**2 * tau + (p.imu_bias_std * tau) ** 2)
+    if held is not None and K > 1:
+        w_imu = np.where(np.asarray(held, dtype=bool), 1.0 / p.held_std_rad**2, w_imu)
     # gyro-bias correction: piecewise linear in time, knots every bias_knot_s (blocks K..K+S-1)
     span = float(node_ts[-1] - node_ts[0]) if K > 1 else 0.0
     S = max(2, int(np.ceil(span / p.bias_knot_s)) + 1)

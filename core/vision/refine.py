@@ -33,6 +33,7 @@ from core.errors import DataError, EstimationError
 from core.panorama.camera import PinholeCamera
 from core.panorama.pipeline import FrameOrientations, frame_orientations
 
+from .bridge import BridgeParams, chain_breaks, held_intervals, rotate_heading, search_heading
 from .calib import CalibParams, estimate_calibration
 from .features import FeatureParams, detect_features
 from .fusion import FusionParams, correct_samples, fuse_frame_rotations, sample_priors
@@ -66,6 +67,8 @@ class RefineParams:
         guard: run the ground-truth-free acceptance checks. Default True.
         seed: RANSAC seed. Default 0.
         features, pairs, match, calib, fusion, guard_params: the stages' settings.
+        bridge: the heading search across saturated-gyro chain breaks (:mod:`.bridge`; run
+            with the loop closures).
     """
 
     max_time_offset_s: float = 0.25
@@ -86,6 +89,7 @@ class RefineParams:
     calib: CalibParams = field(default_factory=CalibParams)
     fusion: FusionParams = field(default_factory=FusionParams)
     guard_params: GuardParams = field(default_factory=GuardParams)
+    bridge: BridgeParams = field(default_factory=BridgeParams)
 
 
 REPORT_KEYS = ("frames_used", "frames_skipped", "pairs", "loop_closures", "inliers_median",
@@ -346,7 +350,8 @@ class _Run:
         return ""
 
     def fusion(self) -> str:
-        """Rotation averaging over the frames inside the IMU range, then loop closures."""
+        """Rotation averaging over the frames inside the IMU range, a heading search across
+        saturated-gyro chain breaks (:mod:`.bridge`), then loop closures."""
         p, K = self.p, self.K
         its = self.imu_ts
         node_ts_all = self.cam_ts + self.offset
@@ -358,23 +363,36 @@ class _Run:
         node_of[frames_in] = np.arange(frames_in.size)
         self.node_ts = node_ts_all[frames_in]
         self.R_imu_n = quat.to_matrix(quat.slerp(its, self.q_imu, self.node_ts))
-        fr = fuse_frame_rotations(self.R_imu_n, self.node_ts, self.R_imu_n, self.seq, node_of,
-                                  self.R_bc, p.fusion)
-        self.report("fusion", 0.4)
+        held = held_intervals(self.node_ts, its, self.samples.gyro_saturated)
+        self.held = held
+
+        def fuse(R0: np.ndarray, pairs: list[PairRotation]):
+            return fuse_frame_rotations(R0, self.node_ts, self.R_imu_n, pairs, node_of,
+                                        self.R_bc, p.fusion, held=held)
+
+        fr = fuse(self.R_imu_n, self.seq)
+        self.report("fusion", 0.3)
         loops: list[PairRotation] = []
         if p.loop_closures:
+            R0, loops = self._bridge(fr.R, frames_in, node_of, held)
+            if loops:
+                fr = fuse(R0, self.seq + loops)
+            self.report("fusion", 0.4)
             R_cam = np.tile(np.eye(3), (K, 1, 1))
             R_cam[frames_in] = fr.R @ self.R_bc
             ps2 = select_pairs(R_cam[frames_in], self.cam_ts[frames_in],
                                self.usable[frames_in], self.cam, p.pairs, loops=True)
             lp = frames_in[ps2.ij[ps2.loop]] if len(ps2) else np.zeros((0, 2), np.int64)
+            have = {(x.i, x.j) for x in loops}
+            lp = np.array([x for x in lp.tolist() if tuple(x) not in have],
+                          dtype=np.int64).reshape(-1, 2)
             if lp.shape[0]:
-                loops = match_pairs(self.fs, self.rays, lp, R_cam, self.cam_ts, self.cam,
-                                    p.match, base_radius_px=math.inf, seed=p.seed + 1)
+                loops = loops + match_pairs(self.fs, self.rays, lp, R_cam, self.cam_ts,
+                                            self.cam, p.match, base_radius_px=math.inf,
+                                            seed=p.seed + 1)
             self.report("fusion", 0.7)
             if loops:
-                fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n, self.seq + loops,
-                                          node_of, self.R_bc, p.fusion)
+                fr = fuse(fr.R, self.seq + loops)
         self.fr = fr
         all_pairs = [x for x in self.seq + loops if node_of[x.i] >= 0 and node_of[x.j] >= 0]
         # pairs the robust loss turned down do not count as used
@@ -385,6 +403,32 @@ class _Run:
         self.n_loops = sum(1 for x in self.kept if id(x) in loop_ids)
         self.used = int(np.count_nonzero(self.usable & inside))
         return ""
+
+    def _bridge(self, R: np.ndarray, frames_in: np.ndarray, node_of: np.ndarray,
+                held: np.ndarray) -> tuple[np.ndarray, list[PairRotation]]:
+        """Heading search across every chain break where the gyro saturated
+        (:func:`.bridge.search_heading`): the fused node rotations ``R`` (K, 3, 3) with the
+        segment after each bridged break turned about world z, and the loop closures that
+        decided it (empty when nothing was bridged)."""
+        if not held.any():
+            return R, []
+        p = self.p
+        ctx = {"features": self.fs, "rays": self.rays, "ts": self.cam_ts,
+               "usable": self.usable, "camera": self.cam, "R_bc": self.R_bc,
+               "pairs": p.pairs, "match": p.match, "seed": p.seed + 2}
+        loops: list[PairRotation] = []
+        for brk in chain_breaks(self.seq, node_of, held)[:p.bridge.max_breaks]:
+            t = float(self.node_ts[brk.rotate_from] - self.imu_ts[0])
+            hb = search_heading(R, brk, frames_in, node_of, ctx, p.bridge)
+            if hb is None:
+                self.notes.append(f"gyro saturated at {t:.1f} s and no frame pair spans it: "
+                                  "no heading found across it (the IMU's kept)")
+                continue
+            R = rotate_heading(R, brk.rotate_from, hb.psi_deg)
+            loops += hb.loops
+            self.notes.append(f"saturated-gyro break at {t:.1f} s bridged: heading "
+                              f"{hb.psi_deg:+.1f} deg ({len(hb.loops)} loop pairs)")
+        return R, loops
 
     def smoother(self) -> str:
         """Back to every IMU sample: the smoother with the frame priors."""
