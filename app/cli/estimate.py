@@ -14,12 +14,23 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from app.cli.camera_args import (
+    StageProgress,
+    add_camera_model_args,
+    camera_model_from_args,
+    check_camera_model_args,
+)
 from app.cli.help_format import DefaultsHelpFormatter
 from core.errors import DataError, OutputExistsError
+
+if TYPE_CHECKING:
+    from core.data import BroadTrial
+    from core.estimate_types import EstimateResult
+    from core.evaluation import VsViconMetrics
 
 HEADING_NOTE = (
     "6-D estimator (gyro + accelerometer): heading has no reference, so heading and total "
@@ -43,13 +54,21 @@ def add_parser(subparsers: Any, name: str, help_text: str) -> argparse.ArgumentP
                      help="use the embedded synthetic rig (with its VICON) instead of a file")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic rig")
     p.add_argument("--vicon", type=Path, help="VICON file to score against")
+    p.add_argument("--cam", type=Path,
+                   help="camera file (course .p / .npz: cam, ts) of the same recording: the "
+                   "frames refine the estimate (time offset, camera rotation, yaw drift); the "
+                   "report gets a camera_refinement block")
+    p.add_argument("--with-camera", action="store_true",
+                   help="with --synthetic: render the rig's camera and refine with it")
+    add_camera_model_args(p)
     p.add_argument("--method", default="smoother", choices=sorted(ESTIMATORS),
                    help="estimator (default: smoother, the project's most accurate; pgd is the "
                    "seed's cost with equal weights, solved by projected gradient descent); "
                    + "; ".join(f"{k}: {v.description}" for k, v in sorted(ESTIMATORS.items())))
     p.add_argument("--iters", type=int, default=None,
                    help="maximum iterations (default: the method's own; PGD 200)")
-    p.add_argument("--learning-rate", "--lr", dest="learning_rate", type=float, default=None,
+    p.add_argument("--learning-rate", "--lr", dest="learning_rate", metavar="RATE", type=float,
+                   default=None,
                    help="PGD step size (--lr is the short spelling; default: the method's "
                    "own, PGD 0.02)")
     p.add_argument("--tol", type=float, default=None,
@@ -80,6 +99,7 @@ class Inputs:
     broad: Any = None  # BroadTrial | None
     calibration: dict[str, Any] = field(default_factory=dict)
     saturation_spans: list[tuple[float, float]] = field(default_factory=list)
+    camera: Any = None  # Camera | None: frames that refine the estimate
 
 
 def _outputs(args: argparse.Namespace) -> list[Path]:
@@ -106,6 +126,18 @@ def _check_outputs(args: argparse.Namespace) -> None:
 
 
 def _load(args: argparse.Namespace) -> Inputs:
+    """The IMU samples, the reference (VICON or BROAD) and the camera, if any."""
+    inp = _load_imu(args)
+    if args.cam is not None:
+        from core.io import load_camera
+
+        if not args.cam.exists():
+            raise DataError(args.cam, "no such file")
+        inp.camera = load_camera(args.cam)
+    return inp
+
+
+def _load_imu(args: argparse.Namespace) -> Inputs:
     from core.calibration import Calibration, calibrate, default_calibration
     from core.io import is_broad, load_broad, load_imu, load_vicon
     from core.plots import saturation_spans
@@ -118,12 +150,14 @@ def _load(args: argparse.Namespace) -> Inputs:
     if args.synthetic:
         from core.synthetic import make_rig
 
-        rig = make_rig(seed=args.seed, with_camera=False)
+        rig = make_rig(seed=args.seed, with_camera=args.with_camera,
+                       progress=args.with_camera and not args.quiet)
         samples, rep = calibrate(rig.raw_imu, calib if calib is not None else rig.calibration)
         vicon = rig.vicon if args.vicon is None else load_vicon(args.vicon)
         return Inputs(f"synthetic rig (seed {args.seed})", samples, vicon=vicon,
                       calibration=_calibration_summary(rep),
-                      saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated))
+                      saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated),
+                      camera=rig.camera)
     path = args.imu
     if not path.exists():
         raise DataError(path, "no such file")
@@ -138,6 +172,20 @@ def _load(args: argparse.Namespace) -> Inputs:
     vicon = load_vicon(args.vicon) if args.vicon is not None else None
     return Inputs(str(path), samples, vicon=vicon, calibration=_calibration_summary(rep),
                   saturation_spans=saturation_spans(samples.ts, samples.gyro_saturated))
+
+
+def _refine(args: argparse.Namespace, inp: Inputs, q0: np.ndarray, res: Any) -> tuple[Any, Any]:
+    """The camera-aided estimate on top of ``res`` (core.vision); (result, refinement)."""
+    from core.vision import camera_aided_estimate
+
+    model = camera_model_from_args(args, inp.camera.frames.shape)
+    bar = StageProgress(not args.quiet)
+    try:
+        cae = camera_aided_estimate(inp.samples, inp.camera, q0=q0, imu_only=res,
+                                    camera_model=model, stage_progress=bar)
+    finally:
+        bar.close()
+    return cae.result, cae.refinement
 
 
 def _calibration_summary(rep: Any) -> dict[str, Any]:
@@ -207,18 +255,7 @@ def run(args: argparse.Namespace) -> int:
     from core.initial import initial_orientation
 
     t_start = time.perf_counter()
-    for name in ("iters",):
-        v = getattr(args, name)
-        if v is not None and v < 0:
-            raise DataError(f"--{name}", f"must be >= 0, got {v}")
-    if args.learning_rate is not None and not (math.isfinite(args.learning_rate)
-                                                and args.learning_rate > 0):
-        raise DataError("--learning-rate", f"must be a positive number, got {args.learning_rate}")
-    if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
-        raise DataError("--tol", f"must be >= 0, got {args.tol}")
-    fixed_offset = _parse_clock_offset(args.clock_offset)
-    _check_outputs(args)
-
+    fixed_offset = _check_args(args)
     inp = _load(args)
     samples = inp.samples
     q0 = initial_orientation(samples)
@@ -228,57 +265,23 @@ def run(args: argparse.Namespace) -> int:
                        learning_rate=args.learning_rate, tol=args.tol, progress=bar)
     finally:
         bar.close()
-    integ = res if args.method == "integrate" else estimate(samples, "integrate", q0=q0)
+    imu_only, refinement = res, None
+    if inp.camera is not None:
+        res, refinement = _refine(args, inp, q0, res)
+    integ = imu_only if args.method == "integrate" else estimate(samples, "integrate", q0=q0)
 
-    report: dict[str, Any] = {
-        "input": inp.source,
-        "method": res.method,
-        "n_samples": len(samples),
-        "iterations": res.iterations,
-        "final_cost": res.final_cost,
-        "cost_history": res.cost_history,
-        "term_history": res.term_history,
-        "compile_seconds": res.compile_seconds,
-        "optimize_seconds": res.optimize_seconds,
-        "estimate_seconds": res.seconds,
-        "method_info": res.info,
-        "q0": q0,
-        "calibration": inp.calibration,
-        "yaw_note": YAW_NOTE,
-    }
-
+    report = _base_report(inp, res, q0)
     vic_metrics = integ_metrics = None
     if inp.vicon is not None:
-        try:
-            est_off = ev.estimate_clock_offset(res.ts, samples.gyro, inp.vicon)
-        except DataError:
-            est_off = math.nan
-        offset = est_off if fixed_offset is None else fixed_offset
-        if not math.isfinite(offset):
-            offset = 0.0
-        vic_metrics = ev.evaluate_vicon(res.ts, res.quat, inp.vicon, clock_offset=offset)
-        integ_metrics = ev.evaluate_vicon(integ.ts, integ.quat, inp.vicon, clock_offset=offset)
-        report.update(
-            mae_deg=vic_metrics.mae_deg,
-            rmse_deg=vic_metrics.rmse_deg,
-            geodesic_mean_deg=vic_metrics.geodesic_mean_deg,
-            vicon=vic_metrics.to_dict() | {"source": inp.vicon.source,
-                                           "n_dropped_at_load": inp.vicon.n_dropped},
-            clock_offset_estimate_s=est_off,
-            clock_offset_applied_s=offset,
-            integration_vs_vicon=integ_metrics.to_dict(),
+        vic_metrics, integ_metrics = _add_vicon_report(
+            report, inp, res, integ, imu_only if refinement is not None else None, fixed_offset
         )
-
+    if refinement is not None:
+        report["camera"] = inp.camera.source
+        report["camera_refinement"] = refinement.report()
     broad = None
     if inp.broad is not None:
-        trial = inp.broad
-        broad = ev.broad_errors(res.quat, trial.ref_quat, trial.movement)
-        broad_int = ev.broad_errors(integ.quat, trial.ref_quat, trial.movement)
-        report.update(
-            inclination_rmse_deg=broad["inclination_rmse_deg"],
-            broad=broad | {"note": HEADING_NOTE, "rate_hz": trial.rate_hz},
-            integration_broad=broad_int,
-        )
+        broad = _add_broad_report(report, inp.broad, res, integ)
 
     report["warnings"] = _warnings(inp, res)
     grav = ev.gravity_consistency(samples, res.quat)
@@ -301,6 +304,100 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(_summary(report, inp, vic_metrics, integ_metrics, broad, grav, smooth))
     return 0
+
+
+def _check_args(args: argparse.Namespace) -> float | None:
+    """Refuse bad option values and outputs before anything is loaded (DataError naming the
+    option); returns the fixed ``--clock-offset`` in seconds, or None (estimate it)."""
+    for name in ("iters",):
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            raise DataError(f"--{name}", f"must be >= 0, got {v}")
+    if args.learning_rate is not None and not (math.isfinite(args.learning_rate)
+                                                and args.learning_rate > 0):
+        raise DataError("--learning-rate", f"must be a positive number, got {args.learning_rate}")
+    if args.tol is not None and not (math.isfinite(args.tol) and args.tol >= 0):
+        raise DataError("--tol", f"must be >= 0, got {args.tol}")
+    fixed_offset = _parse_clock_offset(args.clock_offset)
+    check_camera_model_args(args)
+    if args.with_camera and not args.synthetic:
+        raise DataError("--with-camera", "applies to --synthetic only; give --cam FILE")
+    if args.with_camera and args.cam is not None:
+        raise DataError("--with-camera", "the synthetic rig renders its own camera; drop --cam")
+    _check_outputs(args)
+    return fixed_offset
+
+
+def _base_report(inp: Inputs, res: EstimateResult, q0: np.ndarray) -> dict[str, Any]:
+    """The report's first keys: the input, the method and its run, ``q0``, the calibration."""
+    return {
+        "input": inp.source,
+        "method": res.method,
+        "n_samples": len(inp.samples),
+        "iterations": res.iterations,
+        "final_cost": res.final_cost,
+        "cost_history": res.cost_history,
+        "term_history": res.term_history,
+        "compile_seconds": res.compile_seconds,
+        "optimize_seconds": res.optimize_seconds,
+        "estimate_seconds": res.seconds,
+        "method_info": res.info,
+        "q0": q0,
+        "calibration": inp.calibration,
+        "yaw_note": YAW_NOTE,
+    }
+
+
+def _add_vicon_report(
+    report: dict[str, Any], inp: Inputs, res: EstimateResult, integ: EstimateResult,
+    imu_only: EstimateResult | None, fixed_offset: float | None,
+) -> tuple[VsViconMetrics, VsViconMetrics]:
+    """Add the metrics against VICON to ``report`` (the estimate, plain integration and, with a
+    camera refinement, the IMU-only estimate ``imu_only``) at the clock offset given or
+    estimated by rate correlation (0 if neither); returns the estimate's and integration's
+    :class:`VsViconMetrics`."""
+    from core import evaluation as ev
+
+    try:
+        est_off = ev.estimate_clock_offset(res.ts, inp.samples.gyro, inp.vicon)
+    except DataError:
+        est_off = math.nan
+    offset = est_off if fixed_offset is None else fixed_offset
+    if not math.isfinite(offset):
+        offset = 0.0
+    vic_metrics = ev.evaluate_vicon(res.ts, res.quat, inp.vicon, clock_offset=offset)
+    integ_metrics = ev.evaluate_vicon(integ.ts, integ.quat, inp.vicon, clock_offset=offset)
+    report.update(
+        mae_deg=vic_metrics.mae_deg,
+        rmse_deg=vic_metrics.rmse_deg,
+        geodesic_mean_deg=vic_metrics.geodesic_mean_deg,
+        vicon=vic_metrics.to_dict() | {"source": inp.vicon.source,
+                                       "n_dropped_at_load": inp.vicon.n_dropped},
+        clock_offset_estimate_s=est_off,
+        clock_offset_applied_s=offset,
+        integration_vs_vicon=integ_metrics.to_dict(),
+    )
+    if imu_only is not None:
+        report["imu_only_vs_vicon"] = ev.evaluate_vicon(
+            imu_only.ts, imu_only.quat, inp.vicon, clock_offset=offset).to_dict()
+    return vic_metrics, integ_metrics
+
+
+def _add_broad_report(
+    report: dict[str, Any], trial: BroadTrial, res: EstimateResult, integ: EstimateResult
+) -> dict[str, Any]:
+    """Add the errors against a BROAD trial's reference (estimate and plain integration) to
+    ``report``; returns the estimate's."""
+    from core import evaluation as ev
+
+    broad = ev.broad_errors(res.quat, trial.ref_quat, trial.movement)
+    broad_int = ev.broad_errors(integ.quat, trial.ref_quat, trial.movement)
+    report.update(
+        inclination_rmse_deg=broad["inclination_rmse_deg"],
+        broad=broad | {"note": HEADING_NOTE, "rate_hz": trial.rate_hz},
+        integration_broad=broad_int,
+    )
+    return broad
 
 
 def _write_plots(args: argparse.Namespace, inp: Inputs, res: Any, integ: Any,
@@ -328,7 +425,8 @@ def _write_plots(args: argparse.Namespace, inp: Inputs, res: Any, integ: Any,
                          title=f"{Path(inp.source).name}: {res.method}")
     plots.save_figure(fig, args.plot, force=args.force)
     fig = plots.plot_cost(res.cost_history if len(res.cost_history) else [res.final_cost],
-                          res.term_history, title=f"{res.method} cost")
+                          res.term_history, title=f"{res.method} cost",
+                          iterations=res.info.get("cost_history_iterations"))
     plots.save_figure(fig, plots.cost_plot_path(args.plot), force=args.force)
 
 
@@ -357,6 +455,19 @@ def _summary(report: dict[str, Any], inp: Inputs, vic: Any, integ: Any, broad: A
                      f"heading {broad['heading_rmse_deg']:.2f}, total "
                      f"{broad['total_rmse_deg']:.2f} ({broad['n_scored']} movement samples)")
         lines.append(f"  note: {HEADING_NOTE}")
+    cr = report.get("camera_refinement")
+    if cr is not None:
+        lines.append(
+            f"camera refinement: {'accepted' if cr['accepted'] else 'not applied'} "
+            f"({cr['reason']}); {cr['frames_used']} frames used, {cr['frames_skipped']} "
+            f"skipped, {cr['pairs']} pairs ({cr['loop_closures']} loop closures), time offset "
+            f"{cr['time_offset_ms']:+.1f} ms, camera rotation {cr['camera_rotation_deg']:.2f} "
+            f"deg, {cr['refine_seconds']:.1f} s")
+        imu = report.get("imu_only_vs_vicon")
+        if imu is not None:
+            m = imu["mae_deg"]
+            lines.append(f"{'IMU-only MAE':<16}{m['roll']:8.2f}{m['pitch']:8.2f}{m['yaw']:8.2f}"
+                         f"{imu['geodesic_mean_deg']:10.2f}")
     lines.append(f"gravity consistency: mean {grav.mean_deg:.2f} deg, p95 {grav.p95_deg:.2f} deg "
                  f"over {grav.n_used} low-motion samples; smoothness: max jump "
                  f"{smooth.max_jump_deg:.2f} deg, {smooth.n_accel_outliers} angular-acceleration "
