@@ -1,7 +1,7 @@
 """The smoother's Gauss-Newton path as it was before the banded rewrite (issue 12), kept as a
 test reference: per-term block assembly (D, O, g), LAPACK banded Cholesky of the dense 9 x 9
 block-tridiagonal matrix (bandwidth 17) and the same step-halving loop. The problem data
-(``core.smoother._build_problem``) is shared; everything downstream of it is the old code.
+(``core.smoother_model._build_problem``) is shared; everything downstream of it is the old code.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import numpy as np
 from scipy.linalg import cho_solve_banded, cholesky_banded
 
 from core import quaternion as quat
-from core.smoother import (
+from core.smoother_model import (
     BLOCK,
     G0,
     OrientationPriors,

@@ -14,20 +14,9 @@ from core.data import ImuSamples
 from core.errors import DataError
 from core.initial import initial_orientation
 from core.integration import integrate
-from core.smoother import (
-    BLOCK,
-    KD,
-    OrientationPriors,
-    Smoother,
-    SmootherParams,
-    SmootherState,
-    _build_problem,
-    _cost,
-    _normal_equations,
-    _residuals,
-    _retract,
-    smooth,
-)
+from core.smoother import BLOCK, KD, OrientationPriors, Smoother, SmootherParams, smooth
+from core.smoother_band import _normal_equations
+from core.smoother_model import SmootherState, _build_problem, _cost, _residuals, _retract
 
 
 def _small_problem(T: int = 6, seed: int = 0, priors: bool = False):
@@ -53,9 +42,9 @@ def test_assembly_matches_previous_implementation(priors: bool, chunk: int,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     """H and g assembled in the band equal the old per-term block assembly (all of H: so no
     entry lies outside the band of width KD in the solver order), also across chunks."""
-    import core.smoother
+    import core.smoother_band
 
-    monkeypatch.setattr(core.smoother, "_CHUNK", chunk)
+    monkeypatch.setattr(core.smoother_band, "_CHUNK", chunk)
     pb, st, p = _small_problem(T=7, priors=priors)
     p = dataclasses.replace(p, huber_k=1.0)  # some velocity residuals beyond Huber's k
     ne = _normal_equations(pb, st, p)
