@@ -1,7 +1,7 @@
 """The package layout stays navigable: imports go downwards and the calibration stays small.
 
 Reads the source with ``ast`` (nothing is imported). The import graph of ``core`` and ``app``
-must have no circle except the one still being untangled (estimators <-> smoother); no
+must have no circle; no
 function in ``core`` or ``app`` is over 80 lines and no module over 700, except the few listed
 below that other work is still splitting; the split packages (``core/calibration/``,
 ``core/synthetic/``, ``core/io/``) keep every module within 350 lines.
@@ -14,14 +14,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 #: import circles not yet broken (strongly connected groups of modules)
-KNOWN_CIRCLES = [{"core.estimators", "core.smoother"}]
+KNOWN_CIRCLES: list[set[str]] = []
 #: functions over 80 lines not yet split (path:name); may only shrink
 KNOWN_LONG_FUNCTIONS = {
     "core/vision/calib.py:estimate_calibration",
     "core/vision/fusion.py:fuse_frame_rotations",
 }
 #: modules over 700 lines not yet split; may only shrink
-KNOWN_LARGE_MODULES = {"core/safe_pickle.py", "core/smoother.py"}
+KNOWN_LARGE_MODULES = {"core/safe_pickle.py"}
 #: packages whose modules stay within 350 lines
 SPLIT_PACKAGES = ("core/calibration", "core/synthetic", "core/io")
 
