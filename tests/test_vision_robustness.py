@@ -4,10 +4,11 @@ benchmarks/bench_vision_robustness.py).
 A fast spin beyond the gyro range (``make_rig(saturation=True)``, the held gyro loses ~50 deg
 of yaw): the frames across the spin do not match (35-50 deg per frame at 17-12 Hz), so the
 chain of sequential pairs breaks; loop candidates chosen with the fused heading after the
-spin (~50 deg off, far outside the 27-deg overlap window) would not match. ``core.vision.bridge``
-searches the heading of the segment after the break (hypotheses every 15 deg, loop pairs
-across the break matched unguided) and the fusion releases the IMU factors over the held
-samples, so the loop closures set the heading.
+spin (~50 deg off, far outside the 27-deg overlap window) would not match.
+``core.vision.relocalize`` matches keyframes across the break without the orientation prior
+and re-aligns the rotations after it, and the IMU factors over the saturated samples lose
+their weight, so the loop closures set the heading (docs/vision.md, "Gyro saturation:
+bridging a spin").
 """
 
 from __future__ import annotations

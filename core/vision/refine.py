@@ -33,13 +33,13 @@ from core.errors import DataError, EstimationError
 from core.panorama.camera import PinholeCamera
 from core.panorama.pipeline import FrameOrientations, frame_orientations
 
-from .bridge import BridgeParams, chain_breaks, held_intervals, rotate_heading, search_heading
 from .calib import CalibParams, estimate_calibration
 from .features import FeatureParams, detect_features
 from .fusion import FusionParams, correct_samples, fuse_frame_rotations, sample_priors
 from .guard import GuardParams, check_refinement
 from .pairs import PairParams, select_pairs
 from .relative import MatchParams, PairRotation, frame_rays, match_pairs
+from .relocalize import align_components, chain_components, cross_component_pairs
 
 
 @dataclass(frozen=True)
@@ -64,11 +64,13 @@ class RefineParams:
             start's heading by 0.13 deg on the webcam rig).
         use_smoother: run the IMU smoother with the frame priors (else interpolate the
             per-frame corrections between frames). Default True.
+        relocalize: match across breaks of the frame chain without the orientation prior
+            and re-align the initial rotations (:mod:`.relocalize`). Default True.
+        saturated_weight: factor on the information of IMU factors whose gap contains a
+            saturated gyro sample. Default 1e-4.
         guard: run the ground-truth-free acceptance checks. Default True.
         seed: RANSAC seed. Default 0.
         features, pairs, match, calib, fusion, guard_params: the stages' settings.
-        bridge: the heading search across saturated-gyro chain breaks (:mod:`.bridge`; run
-            with the loop closures).
     """
 
     max_time_offset_s: float = 0.25
@@ -81,6 +83,8 @@ class RefineParams:
     heading_window_s: float = 1.0
     smoother_bias_walk: float = 2e-3
     use_smoother: bool = True
+    relocalize: bool = True
+    saturated_weight: float = 1e-4
     guard: bool = True
     seed: int = 0
     features: FeatureParams = field(default_factory=FeatureParams)
@@ -89,7 +93,6 @@ class RefineParams:
     calib: CalibParams = field(default_factory=CalibParams)
     fusion: FusionParams = field(default_factory=FusionParams)
     guard_params: GuardParams = field(default_factory=GuardParams)
-    bridge: BridgeParams = field(default_factory=BridgeParams)
 
 
 REPORT_KEYS = ("frames_used", "frames_skipped", "pairs", "loop_closures", "inliers_median",
@@ -350,8 +353,7 @@ class _Run:
         return ""
 
     def fusion(self) -> str:
-        """Rotation averaging over the frames inside the IMU range, a heading search across
-        saturated-gyro chain breaks (:mod:`.bridge`), then loop closures."""
+        """Rotation averaging over the frames inside the IMU range, then loop closures."""
         p, K = self.p, self.K
         its = self.imu_ts
         node_ts_all = self.cam_ts + self.offset
@@ -363,37 +365,28 @@ class _Run:
         node_of[frames_in] = np.arange(frames_in.size)
         self.node_ts = node_ts_all[frames_in]
         self.R_imu_n = quat.to_matrix(quat.slerp(its, self.q_imu, self.node_ts))
-        held = held_intervals(self.node_ts, its, self.samples.gyro_saturated)
-        self.held = held
-
-        def fuse(R0: np.ndarray, pairs: list[PairRotation]):
-            return fuse_frame_rotations(R0, self.node_ts, self.R_imu_n, pairs, node_of,
-                                        self.R_bc, p.fusion, held=held)
-
-        fr = fuse(self.R_imu_n, self.seq)
-        self.report("fusion", 0.3)
+        imu_scale = _saturated_gap_scale(self.samples, self.node_ts, p.saturated_weight)
+        R0, cross = self.relocalize(node_of)
+        fr = fuse_frame_rotations(R0, self.node_ts, self.R_imu_n, self.seq + cross, node_of,
+                                  self.R_bc, p.fusion, imu_scale)
+        self.report("fusion", 0.4)
         loops: list[PairRotation] = []
         if p.loop_closures:
-            R0, loops = self._bridge(fr.R, frames_in, node_of, held)
-            if loops:
-                fr = fuse(R0, self.seq + loops)
-            self.report("fusion", 0.4)
             R_cam = np.tile(np.eye(3), (K, 1, 1))
             R_cam[frames_in] = fr.R @ self.R_bc
             ps2 = select_pairs(R_cam[frames_in], self.cam_ts[frames_in],
                                self.usable[frames_in], self.cam, p.pairs, loops=True)
             lp = frames_in[ps2.ij[ps2.loop]] if len(ps2) else np.zeros((0, 2), np.int64)
-            have = {(x.i, x.j) for x in loops}
-            lp = np.array([x for x in lp.tolist() if tuple(x) not in have],
-                          dtype=np.int64).reshape(-1, 2)
             if lp.shape[0]:
-                loops = loops + match_pairs(self.fs, self.rays, lp, R_cam, self.cam_ts,
-                                            self.cam, p.match, base_radius_px=math.inf,
-                                            seed=p.seed + 1)
+                loops = match_pairs(self.fs, self.rays, lp, R_cam, self.cam_ts, self.cam,
+                                    p.match, base_radius_px=math.inf, seed=p.seed + 1)
             self.report("fusion", 0.7)
             if loops:
-                fr = fuse(fr.R, self.seq + loops)
+                fr = fuse_frame_rotations(fr.R, self.node_ts, self.R_imu_n,
+                                          self.seq + cross + loops, node_of, self.R_bc,
+                                          p.fusion, imu_scale)
         self.fr = fr
+        loops = cross + loops
         all_pairs = [x for x in self.seq + loops if node_of[x.i] >= 0 and node_of[x.j] >= 0]
         # pairs the robust loss turned down do not count as used
         w = fr.pair_weight if fr.pair_weight.shape[0] == len(all_pairs) else \
@@ -404,31 +397,22 @@ class _Run:
         self.used = int(np.count_nonzero(self.usable & inside))
         return ""
 
-    def _bridge(self, R: np.ndarray, frames_in: np.ndarray, node_of: np.ndarray,
-                held: np.ndarray) -> tuple[np.ndarray, list[PairRotation]]:
-        """Heading search across every chain break where the gyro saturated
-        (:func:`.bridge.search_heading`): the fused node rotations ``R`` (K, 3, 3) with the
-        segment after each bridged break turned about world z, and the loop closures that
-        decided it (empty when nothing was bridged)."""
-        if not held.any():
-            return R, []
-        p = self.p
-        ctx = {"features": self.fs, "rays": self.rays, "ts": self.cam_ts,
-               "usable": self.usable, "camera": self.cam, "R_bc": self.R_bc,
-               "pairs": p.pairs, "match": p.match, "seed": p.seed + 2}
-        loops: list[PairRotation] = []
-        for brk in chain_breaks(self.seq, node_of, held)[:p.bridge.max_breaks]:
-            t = float(self.node_ts[brk.rotate_from] - self.imu_ts[0])
-            hb = search_heading(R, brk, frames_in, node_of, ctx, p.bridge)
-            if hb is None:
-                self.notes.append(f"gyro saturated at {t:.1f} s and no frame pair spans it: "
-                                  "no heading found across it (the IMU's kept)")
-                continue
-            R = rotate_heading(R, brk.rotate_from, hb.psi_deg)
-            loops += hb.loops
-            self.notes.append(f"saturated-gyro break at {t:.1f} s bridged: heading "
-                              f"{hb.psi_deg:+.1f} deg ({len(hb.loops)} loop pairs)")
-        return R, loops
+    def relocalize(self, node_of: np.ndarray) -> tuple[np.ndarray, list[PairRotation]]:
+        """Cross-component pairs across breaks of the frame chain and the initial rotations
+        aligned with them (:mod:`.relocalize`)."""
+        if not self.p.relocalize:
+            return self.R_imu_n, []
+        usable = self.usable & (node_of >= 0)
+        comps = chain_components(self.K, usable, self.seq)
+        if len(comps) < 2:
+            return self.R_imu_n, []
+        cross = cross_component_pairs(comps, self.fs, self.rays, self.cam, self.p.match,
+                                      seed=self.p.seed + 2)
+        R0, n = align_components(self.R_imu_n, node_of, comps, cross, self.R_bc)
+        if n:
+            self.notes.append(f"{n} break{'s' if n > 1 else ''} of the frame chain "
+                              "re-aligned by matching across them")
+        return R0, cross
 
     def smoother(self) -> str:
         """Back to every IMU sample: the smoother with the frame priors."""
@@ -466,6 +450,24 @@ class _Run:
         g = {"overlap_imu": v.overlap_imu, "overlap_refined": v.overlap_refined,
              "gravity_imu_deg": v.gravity_imu_deg, "gravity_refined_deg": v.gravity_refined_deg}
         return self.result(v.accepted, v.reason + tail, q_ref if v.accepted else self.q_imu, g)
+
+
+def _saturated_gap_scale(samples: ImuSamples, node_ts: np.ndarray,
+                         weight: float) -> np.ndarray:
+    """(K-1,) ``weight`` for node gaps containing a saturated gyro sample, else 1."""
+    scale = np.ones(max(node_ts.shape[0] - 1, 0))
+    sat = samples.gyro_saturated
+    if sat is None or scale.size == 0:
+        return scale
+    bad = np.asarray(sat, dtype=bool).reshape(len(samples), -1).any(axis=1)
+    if not bad.any():
+        return scale
+    c = np.concatenate([[0], np.cumsum(bad)])
+    ts = np.asarray(samples.ts, dtype=np.float64)
+    lo = np.searchsorted(ts, node_ts[:-1], side="left")
+    hi = np.searchsorted(ts, node_ts[1:], side="right")
+    scale[(c[np.minimum(hi, ts.shape[0])] - c[lo]) > 0] = weight
+    return scale
 
 
 def _keep_start_heading(samples: ImuSamples, q_ref: np.ndarray, q_imu: np.ndarray,
