@@ -52,6 +52,7 @@ from core.panorama.camera import AngularCamera, PinholeCamera
 from core.panorama.pipeline import FrameOrientations, frame_orientations
 from core.panorama.quality import masked_psnr, world_reference
 from core.panorama.render import render_camera_frames
+from core.rates import trusted_gyro_samples
 from core.synthetic import _exposure_rotations, list_world_images, load_world_image, make_rig
 from core.vision import camera_aided_estimate
 
@@ -176,7 +177,9 @@ def run_case(c: Case, width: int) -> dict:
     # the camera-aided trajectory as if the guard had accepted it (diagnosis only)
     forced_q = ref.refined_quat if ref.refined_quat is not None else cam_q
     try:
-        off = estimate_clock_offset(samples.ts, samples.gyro, rig.vicon)
+        off = estimate_clock_offset(samples.ts, samples.gyro, rig.vicon,
+                                    valid=trusted_gyro_samples(samples.gyro_saturated,
+                                                               len(samples)))
     except Exception:  # noqa: BLE001 - as the CLI: fall back to 0
         off = 0.0
     off = off if math.isfinite(off) else 0.0

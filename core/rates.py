@@ -100,6 +100,14 @@ def angular_rate_from_quat(ts: np.ndarray, quat: np.ndarray) -> tuple[np.ndarray
     return 0.5 * (ts[:-1] + ts[1:]), omega
 
 
+def trusted_gyro_samples(gyro_saturated: np.ndarray | None, n: int) -> np.ndarray:
+    """(n,) bool: IMU samples whose gyro reading is not saturated / held (all True when
+    ``gyro_saturated`` (n, 3) is None)."""
+    if gyro_saturated is None:
+        return np.ones(n, bool)
+    return ~np.asarray(gyro_saturated, dtype=bool).reshape(n, -1).any(axis=1)
+
+
 def estimate_clock_offset(
     ts: np.ndarray,
     quat_or_gyro: np.ndarray,
@@ -108,6 +116,7 @@ def estimate_clock_offset(
     max_offset_s: float = 0.5,
     rate_hz: float = 200.0,
     span: int = 4,
+    valid: np.ndarray | None = None,
 ) -> float:
     """Clock offset (seconds, VICON clock minus estimate clock) by cross-correlating rates.
 
@@ -118,11 +127,21 @@ def estimate_clock_offset(
     ``+-max_offset_s`` seconds that maximises their normalised correlation is returned (parabolic
     sub-sample refinement). The result can be passed as ``clock_offset`` to
     :func:`core.evaluation.evaluate_vicon`; it is not applied by default.
+
+    ``valid`` (N,) bool marks the IMU samples whose rate can be trusted (e.g.
+    ``~samples.gyro_saturated.any(axis=1)``): times within the smoothing window of an invalid
+    sample are left out of the correlation. A saturated spin has no counterpart in the gyro
+    (it reads a held value) while VICON sees it, which otherwise pulls the offset by a
+    large fraction of the spin's length.
     """
     ts = np.asarray(ts, dtype=np.float64)
     x = np.asarray(quat_or_gyro, dtype=np.float64)
+    ok = np.ones(ts.shape[0], bool) if valid is None else np.asarray(valid, dtype=bool)
+    if ok.shape != ts.shape:
+        raise DataError("estimate", f"valid has shape {ok.shape}, expected {ts.shape}")
     if x.shape[-1] == 4:
         t_imu, w_imu = angular_rate_from_quat(ts, x)
+        ok = ok[:-1] & ok[1:]
     elif x.shape[-1] == 3:
         t_imu, w_imu = ts, x
     else:
@@ -138,26 +157,33 @@ def estimate_clock_offset(
     win = 2.0 * span * float(np.median(np.diff(t_vic)))
     k = 2 * int(round(0.5 * win / float(np.median(np.diff(t_imu))))) + 1  # odd: no shift
     m_imu = np.convolve(m_imu, np.ones(k) / k, mode="same")
+    # a time is usable when no invalid sample lies within the smoothing window around it
+    bad = np.convolve((~ok).astype(np.float64), np.ones(k), mode="same") > 0
     lo, hi = max(t_imu[0], t_vic[0]), min(t_imu[-1], t_vic[-1])
     if hi - lo <= 2.0 * max_offset_s:
         raise DataError(vicon.source, "IMU and VICON overlap too short to estimate a clock offset")
     dt = 1.0 / rate_hz
     grid = np.arange(lo, hi, dt)
+    use = ~bad[np.clip(np.searchsorted(t_imu, grid), 0, t_imu.shape[0] - 1)]
+    if np.count_nonzero(use) < 3:
+        raise DataError("estimate", "too few trustworthy IMU samples to estimate a clock offset")
     a = np.interp(grid, t_imu, m_imu)
     b = np.interp(grid, t_vic, m_vic)
-    a = a - a.mean()
+    a = np.where(use, a - a[use].mean(), 0.0)
     b = b - b.mean()
+    w = use.astype(np.float64)
     max_lag = int(round(max_offset_s * rate_hz))
     lags = np.arange(-max_lag, max_lag + 1)
     n = grid.shape[0]
     score = np.empty(lags.shape[0])
     for i, lag in enumerate(lags):
-        # VICON at grid + lag*dt compared with the IMU at grid: b shifted by lag.
+        # VICON at grid + lag*dt compared with the IMU at grid: b shifted by lag; only the
+        # usable IMU times (weight w) take part
         if lag >= 0:
-            aa, bb = a[: n - lag], b[lag:]
+            aa, bb, ww = a[: n - lag], b[lag:], w[: n - lag]
         else:
-            aa, bb = a[-lag:], b[: n + lag]
-        den = np.sqrt(np.sum(aa * aa) * np.sum(bb * bb))
+            aa, bb, ww = a[-lag:], b[: n + lag], w[-lag:]
+        den = np.sqrt(np.sum(aa * aa) * np.sum(ww * bb * bb))
         score[i] = np.sum(aa * bb) / den if den > 0 else -np.inf
     k = int(np.argmax(score))
     frac = 0.0

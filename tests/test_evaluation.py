@@ -380,3 +380,21 @@ def test_real_broad_groups(broad_dir):
     gm = broad_group_means(per, groups)
     assert gm["all_trials"]["n_trials"] == len(present)
     assert gm["all_trials"]["inclination_rmse_deg"] == pytest.approx((len(present) - 1) / 2)
+
+
+def test_clock_offset_ignores_saturated_gyro_samples() -> None:
+    """A saturated spin (the gyro holds a value while VICON sees the spin) pulls the rate
+    correlation far off; leaving the untrusted samples out keeps it near the true offset."""
+    from core.calibration import calibrate
+    from core.rates import estimate_clock_offset, trusted_gyro_samples
+    from core.synthetic import make_rig
+
+    rig = make_rig(seed=3, saturation=True, with_camera=False)
+    samples, _ = calibrate(rig.raw_imu, rig.calibration)
+    ok = trusted_gyro_samples(samples.gyro_saturated, len(samples))
+    assert 0 < np.count_nonzero(~ok) < len(samples) // 10
+    plain = estimate_clock_offset(samples.ts, samples.gyro, rig.vicon)
+    masked = estimate_clock_offset(samples.ts, samples.gyro, rig.vicon, valid=ok)
+    truth = rig.vicon_clock_offset_s
+    assert abs(masked - truth) < 0.04
+    assert abs(masked - truth) < abs(plain - truth) / 3

@@ -138,7 +138,8 @@ def _load_sets(data_dir: Path, calib_path: Path | None, only: list[str] | None
     return out
 
 
-def _clock_offset(ts: np.ndarray, quat: np.ndarray, vicon: Any, spec: str) -> float:
+def _clock_offset(ts: np.ndarray, quat: np.ndarray, vicon: Any, spec: str,
+                  valid: np.ndarray | None = None) -> float:
     """VICON clock minus estimate clock, seconds: ``"auto"`` estimates it from the estimate's
     own angular rates against VICON's (:func:`core.evaluation.estimate_clock_offset`, a pure
     time shift, it cannot change a tilt), so no method gains or loses by its timing
@@ -151,7 +152,7 @@ def _clock_offset(ts: np.ndarray, quat: np.ndarray, vicon: Any, spec: str) -> fl
                             ) from None
     from core.evaluation import estimate_clock_offset
 
-    return float(estimate_clock_offset(ts, quat, vicon))
+    return float(estimate_clock_offset(ts, quat, vicon, valid=valid))
 
 
 # --------------------------------------------------------------------------------------------
@@ -260,7 +261,10 @@ def _run_one(ls: LoadedSet, method: str, quiet: bool, clock_offset: str = "auto"
 def _row(ls: LoadedSet, method: str, res: Any, seconds: float, clock_offset: str) -> Row:
     row = Row(source="", kind=ls.kind, set=ls.name, method=method)
     if ls.kind == "vicon":
-        offset = _clock_offset(res.ts, res.quat, ls.vicon, clock_offset)
+        from core.rates import trusted_gyro_samples
+
+        offset = _clock_offset(res.ts, res.quat, ls.vicon, clock_offset,
+                               trusted_gyro_samples(ls.samples.gyro_saturated, len(ls.samples)))
         row.metrics = vicon_metrics(res.ts, res.quat, ls.vicon, offset)
         row.metrics["clock_offset_ms"] = 1000.0 * offset
     elif ls.kind == "broad":

@@ -357,9 +357,12 @@ def _add_vicon_report(
     estimated by rate correlation (0 if neither); returns the estimate's and integration's
     :class:`VsViconMetrics`."""
     from core import evaluation as ev
+    from core.rates import trusted_gyro_samples
 
     try:
-        est_off = ev.estimate_clock_offset(res.ts, inp.samples.gyro, inp.vicon)
+        est_off = ev.estimate_clock_offset(
+            res.ts, inp.samples.gyro, inp.vicon,
+            valid=trusted_gyro_samples(inp.samples.gyro_saturated, len(inp.samples)))
     except DataError:
         est_off = math.nan
     offset = est_off if fixed_offset is None else fixed_offset
