@@ -440,9 +440,9 @@ def test_large_payload_truncated_or_mismatched(tmp_path: Path) -> None:
 
 
 def test_opcode_budget(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import core.safe_pickle as sp
+    import core.safe_pickle._unpickler as unpickler  # the opcode loop reads its own global
 
-    monkeypatch.setattr(sp, "MAX_OPCODES", 500)
+    monkeypatch.setattr(unpickler, "MAX_OPCODES", 500)
     path = _write(tmp_path / "many.p", pickle.dumps(list(range(1000)), protocol=0))
     with pytest.raises(DataError) as err:
         load_pickle(path)

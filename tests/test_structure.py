@@ -4,7 +4,7 @@ Reads the source with ``ast`` (nothing is imported). The import graph of ``core`
 must have no circle; no
 function in ``core`` or ``app`` is over 80 lines and no module over 700, except the few listed
 below that other work is still splitting; the split packages (``core/calibration/``,
-``core/synthetic/``, ``core/io/``) keep every module within 350 lines.
+``core/synthetic/``, ``core/io/``, ``core/safe_pickle/``) keep every module within 350 lines.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ KNOWN_LONG_FUNCTIONS = {
     "core/vision/fusion.py:fuse_frame_rotations",
 }
 #: modules over 700 lines not yet split; may only shrink
-KNOWN_LARGE_MODULES = {"core/safe_pickle.py"}
+KNOWN_LARGE_MODULES: set[str] = set()
 #: packages whose modules stay within 350 lines
-SPLIT_PACKAGES = ("core/calibration", "core/synthetic", "core/io")
+SPLIT_PACKAGES = ("core/calibration", "core/synthetic", "core/io", "core/safe_pickle")
 
 
 def _modules() -> dict[str, Path]:
