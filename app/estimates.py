@@ -139,6 +139,7 @@ class BackgroundEstimates:
         th.start()
 
     def _work(self, name: str, fn: Callable[[], Estimate]) -> None:
+        _lower_thread_priority()
         try:
             est = fn()
         except Exception as err:  # report on the page; the app keeps running
@@ -194,3 +195,14 @@ class BackgroundEstimates:
                              f"{1e3 * ref.time_offset_s:.0f} ms, camera rotation "
                              f"{ref.camera_rotation_deg:.2f} deg, {ref.refine_seconds:.1f} s)",
                         refinement=ref)
+
+
+def _lower_thread_priority(nice: int = 10) -> None:
+    """Run this thread at a lower CPU priority (Linux threads are scheduled on their own): the
+    live optimiser, the stitcher and the page come first on a 2-core machine."""
+    import os
+
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), nice)
+    except (AttributeError, OSError):  # not Linux, or not permitted: run as is
+        pass
