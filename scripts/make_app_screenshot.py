@@ -1,7 +1,8 @@
 """Write ``docs/img/app.png``: a screenshot of the app on the synthetic rig.
 
 Starts the app in this process on a free port (synthetic rig, the page's defaults), runs a
-short optimisation, shows the background smoother's estimate, stitches every frame with it (the
+short optimisation, shows the camera-aided estimate ("smoother + camera"; the smoother without
+core.vision), stitches every frame with it (the
 "Panorama" tab and the panorama sphere around the rig in the 3D view), moves the timeline to a
 camera frame (its outline on the panorama), then photographs the page at 1600x1000 with
 headless Chromium (Debian's ``/usr/bin/chromium`` through Playwright; never a downloaded
@@ -60,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         _wait(lambda: st.snapshot.status not in ("running", "compiling"), 180, "the optimiser")
         _wait(lambda: st.stitcher is not None, 300, "the synthetic camera")
         _wait(lambda: "smoother" in st.all_estimates(), 120, "the background smoother")
-        st.select_estimate("smoother")
+        best = "smoother + camera" if "smoother + camera" in st.estimate_options() else "smoother"
+        st.select_estimate(best)
+        _wait(lambda: best in st.all_estimates(), 300, f"the {best} estimate")
         st.stitch_all()
         st.set_time(0.62 * st.duration)
         st.stitcher.wait_idle(120)

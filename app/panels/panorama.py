@@ -14,9 +14,6 @@ import viser
 from app.panels.common import guarded, notify
 from app.state import PROJECTIONS, AppState
 
-#: Width of the live preview sent to the browser, pixels.
-PREVIEW_WIDTH = 480
-
 
 def composite(rgba: np.ndarray, background: int = 40) -> np.ndarray:
     """RGBA -> RGB over a dark background (uncovered areas show dark, for the JPEG preview)."""
