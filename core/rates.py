@@ -171,14 +171,18 @@ def estimate_clock_offset(
     b = np.interp(grid, t_vic, m_vic)
     a = np.where(use, a - a[use].mean(), 0.0)
     b = b - b.mean()
-    w = use.astype(np.float64)
-    max_lag = int(round(max_offset_s * rate_hz))
+    return _best_lag(a, b, use.astype(np.float64), int(round(max_offset_s * rate_hz))) * dt
+
+
+def _best_lag(a: np.ndarray, b: np.ndarray, w: np.ndarray, max_lag: int) -> float:
+    """The lag (grid steps, sub-sample) within ``+-max_lag`` maximising the normalised
+    correlation of ``a`` (zero where ``w`` is 0) with ``b`` shifted by the lag; only the
+    times with weight ``w`` take part."""
     lags = np.arange(-max_lag, max_lag + 1)
-    n = grid.shape[0]
+    n = a.shape[0]
     score = np.empty(lags.shape[0])
     for i, lag in enumerate(lags):
-        # VICON at grid + lag*dt compared with the IMU at grid: b shifted by lag; only the
-        # usable IMU times (weight w) take part
+        # b at grid + lag compared with a at grid
         if lag >= 0:
             aa, bb, ww = a[: n - lag], b[lag:], w[: n - lag]
         else:
@@ -192,4 +196,4 @@ def estimate_clock_offset(
         den = y0 - 2.0 * y1 + y2
         if den < 0:
             frac = 0.5 * (y0 - y2) / den
-    return float((lags[k] + frac) * dt)
+    return float(lags[k] + frac)
