@@ -13,9 +13,9 @@ bounded in count and time, and every client disconnects by itself.
   with a red notification to the uploading tab; the dataset stays; nothing runs;
 - exports: never overwrite; disk full / read-only directory reported, no partial file, no
   temporary file left; the download still reaches the tab that clicked;
-- load (``slow``, 60 s): 10 clients connected while the optimiser runs and the timeline
+- load (``slow``, 60 s): 10 clients connected while the optimizer runs and the timeline
   plays; two of them change the learning rate and scrub concurrently. GUI actions are
-  answered within 1 s, memory stays flat, the optimiser's state stays consistent (cost history
+  answered within 1 s, memory stays flat, the optimizer's state stays consistent (cost history
   one record per iteration, unit-norm finite estimate, one learning rate everywhere), and
   after the clients leave no thread or file descriptor is left behind.
 """
@@ -429,7 +429,7 @@ def test_export_never_overwrites_and_failed_writes_leave_nothing(
             return real_write(fd, bytes(buf)[: max(1, len(buf) // 2)])
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(core_io.os, "write", full_disk)
+    monkeypatch.setattr(core_io._outputs.os, "write", full_disk)
     with pytest.raises(DataError, match="no space left on device"):
         state.export_panorama("pano-full.png")
     monkeypatch.undo()
@@ -440,7 +440,7 @@ def test_export_never_overwrites_and_failed_writes_leave_nothing(
     def read_only(*_a: Any, **_k: Any) -> Any:
         raise OSError(errno.EROFS, os.strerror(errno.EROFS))
 
-    monkeypatch.setattr(core_io.tempfile, "mkstemp", read_only)
+    monkeypatch.setattr(core_io._outputs.tempfile, "mkstemp", read_only)
     with pytest.raises(DataError, match="(?i)read-only"):
         state.export_panorama("pano-ro.png")
     monkeypatch.undo()
@@ -480,7 +480,7 @@ def test_export_button_over_the_wire_downloads_and_reports_failures(
             assert (export_dir / "wire-0.png").read_bytes() == png
             # disk full during the write
             monkeypatch.setattr(state, "export_filename", lambda: "wire-full.png")
-            monkeypatch.setattr(core_io.os, "write", lambda fd, b: (_ for _ in ()).throw(
+            monkeypatch.setattr(core_io._outputs.os, "write", lambda fd, b: (_ for _ in ()).throw(
                 OSError(errno.ENOSPC, "No space left on device")))
             t0 = time.monotonic()
             await c.click("Export panorama PNG")
@@ -532,7 +532,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
 
     async def one_round(seconds: float, actions: bool, tail: float = 0.0
                         ) -> list[WireClient]:
-        """``seconds`` with the optimiser running, then ``tail`` seconds with it paused
+        """``seconds`` with the optimizer running, then ``tail`` seconds with it paused
         (clients, playback and actions go on: memory must then stay flat)."""
         clients = [await WireClient(app.port, f"c{i}").connect() for i in range(N_CLIENTS)]
         a, b, watcher = clients[0], clients[1], clients[2]
@@ -682,7 +682,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
         assert v.max() < 1.0, f"{k}: slowest {v.max():.3f} s"
     assert stats["lost_scrubs"] == 0, f"{stats['lost_scrubs']} scrubs were not applied"
     assert stats["lost_lr"] == 0, f"{stats['lost_lr']} learning-rate changes were not applied"
-    # --- the optimiser really ran, and kept one consistent state
+    # --- the optimizer really ran, and kept one consistent state
     assert state.snapshot.iteration > it0 + 100
     assert all(b >= a for a, b in zip(stats["iterations"], stats["iterations"][1:],
                                       strict=False))
@@ -694,7 +694,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
     assert state.snapshot.status != "diverged", state.snapshot.message
     # --- memory. While optimising, the cost history grows with the iterations (one record
     # per iteration, kept for the cost plot): bounded by the iteration count, not by time.
-    # With the optimiser paused (clients, playback, scrubbing and LR changes going on) the
+    # With the optimizer paused (clients, playback, scrubbing and LR changes going on) the
     # resident size must stay flat.
     rss, tail = np.asarray(stats["rss"]), np.asarray(stats["rss_tail"])
     assert rss.size >= 50 and tail.size >= 10
@@ -704,7 +704,7 @@ def test_load_ten_clients_for_a_minute_while_optimising_and_playing(app: ImuPano
           f"({1e3 * growth / max(iters, 1):.2f} MB per 1000); paused tail {tail[0]:.0f} -> "
           f"{tail[-1]:.0f} MB")
     assert growth < 100.0, f"RSS grew by {growth:.0f} MB while optimising"
-    assert float(tail.max() - tail[:3].mean()) < 15.0, f"RSS grows with the optimiser " \
+    assert float(tail.max() - tail[:3].mean()) < 15.0, f"RSS grows with the optimizer " \
         f"paused: {tail.tolist()}"
     # --- nothing left behind by 10 connections
     time.sleep(1.0)
