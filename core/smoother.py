@@ -71,6 +71,7 @@ import numpy as np
 from scipy.linalg import LinAlgError
 
 from core import quaternion as quat
+from core import smoother_jit
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
 from core.estimate_types import EstimateOptions, EstimateResult
@@ -151,9 +152,15 @@ class Smoother:
                             f"{qi.shape}")
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
-        self._res = _residuals(self._pb, self.state)  # residuals of self.state
         self._work: np.ndarray | None = None  # band storage, reused by every iteration
-        self.cost_history: list[float] = [_cost(self._pb, self.state, self.params, self._res)]
+        #: whether the steps run the numba-compiled pass (:mod:`core.smoother_jit`)
+        self.use_jit = smoother_jit.AVAILABLE
+        if self.use_jit:
+            self._res: dict[str, np.ndarray] | None = None
+            self.cost_history: list[float] = [self._jit_cost(self.state)]
+        else:
+            self._res = _residuals(self._pb, self.state)  # residuals of self.state
+            self.cost_history = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
         #: wall seconds spent so far in assembly, factorisation + solve, and line search
@@ -164,8 +171,74 @@ class Smoother:
         """(T, 4) current orientation estimate, wxyz body -> world."""
         return self.state.quat
 
+    def _jit_args(self) -> tuple:
+        pb, p = self._pb, self.params
+        if not hasattr(self, "_jargs"):
+            c = np.ascontiguousarray
+            self._jargs = (c(pb.tau), c(pb.gyro), c(pb.acc), c(pb.w_motion), c(pb.w_vel),
+                           c(pb.w_vprior), c(pb.w_bg_walk), float(p.huber_k),
+                           1.0 / p.gyro_bias_std**2)
+        return self._jargs
+
+    def _jit_cost(self, st: SmootherState) -> float:
+        c = smoother_jit.cost(st.quat, st.velocity, st.gyro_bias, *self._jit_args())
+        if self._pb.prior_index.size:
+            c += smoother_jit.prior_terms(self._pb, st.quat)[3]
+        return float(c)
+
+    def _jit_step(self) -> float:
+        """:meth:`step` through the compiled pass (same model and solver order)."""
+        p, pb, st = self.params, self._pb, self.state
+        T = st.quat.shape[0]
+        t0 = time.perf_counter()
+        if not hasattr(self, "_jband"):  # band storage and gradient, reused by every step
+            self._jband = np.empty((T * BLOCK, KD + 1))
+            self._jgrad = np.empty((T, BLOCK))
+        band, g = self._jband, self._jgrad
+        gauge = np.zeros((3, 3))
+        if pb.use_gauge:
+            gauge = np.outer(pb.yaw_axis0, pb.yaw_axis0) / p.yaw_prior_std**2
+        smoother_jit.assemble(st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge,
+                              band, g)
+        if pb.prior_index.size:
+            idx, Hp, gp, _ = smoother_jit.prior_terms(pb, st.quat)
+            smoother_jit.add_priors(band, g, idx, Hp, gp)
+        t1 = time.perf_counter()
+        dx = np.negative(g)
+        info = smoother_jit.cholesky_solve(band, dx.reshape(-1))
+        if info != 0:  # pragma: no cover - the priors keep H positive definite
+            raise EstimationError("smoother: normal equations not positive definite "
+                                  f"(banded Cholesky failed at row {info})")
+        t2 = time.perf_counter()
+        self.timings["assembly"] += t1 - t0
+        self.timings["solve"] += t2 - t1
+        c0 = self.cost_history[-1]
+        step = 1.0
+        qn, vn, bn = np.empty((T, 4)), np.empty((T, 3)), np.empty((T, 3))
+        try:
+            for _ in range(8):
+                smoother_jit.retract(st.quat, st.velocity, st.gyro_bias, dx, step, qn, vn, bn)
+                trial = SmootherState(quat=qn, velocity=vn, gyro_bias=bn)
+                c = self._jit_cost(trial)
+                if np.isfinite(c) and c <= c0:
+                    break
+                step *= 0.5
+            else:
+                self.converged = True
+                return c0
+        finally:
+            self.timings["line_search"] += time.perf_counter() - t2
+        self.state = SmootherState(quat=qn, velocity=vn, gyro_bias=bn)
+        self.iterations += 1
+        self.cost_history.append(c)
+        if (c0 - c) <= p.tol * max(c0, 1e-300):
+            self.converged = True
+        return c
+
     def step(self) -> float:
         """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
+        if self.use_jit:
+            return self._jit_step()
         p = self.params
         t0 = time.perf_counter()
         if self._work is None:

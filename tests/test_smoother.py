@@ -360,3 +360,52 @@ def test_targets_on_broad_subset(broad_dir) -> None:
     assert np.mean(ours) < 0.6, ours
     if theirs:
         assert np.mean(ours) < np.mean(theirs), (ours, theirs)
+
+
+@pytest.mark.parametrize("priors", [False, True])
+def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
+    """The numba pass (core.smoother_jit) builds the same band, gradient and cost as the numpy
+    path, and its fused banded Cholesky solve matches the dense solve."""
+    jit = pytest.importorskip("core.smoother_jit")
+    if not jit.AVAILABLE:
+        pytest.skip("numba is not installed")
+    pb, st, p = _small_problem(T=7, priors=priors)
+    p = dataclasses.replace(p, huber_k=1.0)
+    ne = _normal_equations(pb, st, p)
+    T = st.quat.shape[0]
+    band, g = np.empty((T * BLOCK, KD + 1)), np.empty((T, BLOCK))
+    gauge = np.outer(pb.yaw_axis0, pb.yaw_axis0) / p.yaw_prior_std**2 if pb.use_gauge \
+        else np.zeros((3, 3))
+    args = (pb.tau, pb.gyro, pb.acc, pb.w_motion, pb.w_vel, pb.w_vprior, pb.w_bg_walk,
+            p.huber_k, 1.0 / p.gyro_bias_std**2)
+    jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band, g)
+    c = jit.cost(st.quat, st.velocity, st.gyro_bias, *args)
+    if priors:
+        idx, Hp, gp, cp = jit.prior_terms(pb, st.quat)
+        jit.add_priors(band, g, idx, Hp, gp)
+        c += cp
+    sc = np.abs(ne.band).max()
+    np.testing.assert_allclose(band.T, ne.band, rtol=0, atol=1e-14 * sc)
+    np.testing.assert_allclose(jit.to_state_order(g), ne.grad, rtol=0,
+                               atol=1e-14 * np.abs(ne.grad).max())
+    assert c == pytest.approx(_cost(pb, st, p), rel=1e-13)
+    x = -g.reshape(-1).copy()
+    assert jit.cholesky_solve(band, x) == 0
+    # backward error (H of this random state is very ill-conditioned: compare residuals)
+    H, xs = ne.dense(), jit.to_state_order(x.reshape(T, BLOCK)).reshape(-1)
+    resid = H @ xs + ne.grad.reshape(-1)
+    assert np.abs(resid).max() < 1e-12 * np.abs(H).max() * np.abs(xs).max()
+
+
+def test_numpy_fallback_gives_the_same_trajectory() -> None:
+    """Without numba (``use_jit = False``) the smoother takes the numpy path; both agree."""
+    m = make_motion(duration=5.0, rate_hz=100.0, seed=4, gyro_noise=0.01,
+                    gyro_bias=(0.01, 0.0, 0.0))
+    q0 = initial_orientation(m.samples)
+    fast = Smoother(m.samples, q0)
+    slow = Smoother(m.samples, q0)
+    slow.use_jit = False
+    a, b = fast.run(), slow.run()
+    assert a.iterations == b.iterations >= 2
+    assert np.max(quat.angle_between(a.quat, b.quat)) < 1e-6
+    assert a.cost_history[-1] == pytest.approx(b.cost_history[-1], rel=1e-9)
