@@ -14,6 +14,11 @@ residuals and cost of the trial steps). Figures are the best of ``--repeats`` ru
 and CPU time (``time.process_time``, less sensitive to other processes on a shared machine);
 the load average before and after is printed: compare ratios within one run.
 
+The first smoother call in the process is timed on its own (not in the best-of): with numba
+installed it includes loading the compiled code from ``core/__pycache__`` (what every CLI run
+pays), or compiling it when that cache is empty (``--cold`` deletes it first); the numba
+import itself is timed in a fresh interpreter. ``--numpy`` also times the numpy fallback.
+
 ``--reference`` also runs the pre-rewrite solver (``tests/smoother_reference.py``: per-term
 block assembly + LAPACK banded Cholesky of bandwidth 17) and prints the largest orientation
 difference between the two trajectories (issue 12 requires < 1e-6 rad).
@@ -77,9 +82,34 @@ def _recordings(args: argparse.Namespace) -> list[tuple[str, ImuSamples]]:
     return out
 
 
-def run_one(name: str, samples: ImuSamples, repeats: int, reference: bool) -> None:
+def _first_call(samples: ImuSamples, q0: np.ndarray) -> None:
+    """Time the process's first smoother call (numba cache load or compile)."""
+    from core.smoother import JIT_MIN_SAMPLES, _jit_module
+
+    if _jit_module() is None or len(samples) < JIT_MIN_SAMPLES:
+        print("  numpy path (numba not installed or fewer than JIT_MIN_SAMPLES samples)")
+        return
+    w, c = time.perf_counter(), time.process_time()
+    estimate(samples, "smoother", q0=q0)
+    w, c = time.perf_counter() - w, time.process_time() - c
+    print(f"  first call in this process (numba code load or compile + the solve): "
+          f"{w:.3f} s wall ({c:.3f} s CPU)")
+
+
+def _numba_import_seconds() -> float:
+    import subprocess
+
+    code = "import time; t = time.perf_counter(); import numba; print(time.perf_counter() - t)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    return float(out.stdout.strip() or "nan")
+
+
+def run_one(name: str, samples: ImuSamples, repeats: int, reference: bool,
+            numpy_path: bool = False, first: bool = False) -> None:
     q0 = initial_orientation(samples)
     print(f"\n{name}: T = {len(samples)}")
+    if first:
+        _first_call(samples, q0)
     try:
         from core.baselines import run_baseline
 
@@ -92,6 +122,13 @@ def run_one(name: str, samples: ImuSamples, repeats: int, reference: bool) -> No
           f"{res.iterations} Gauss-Newton steps")
     print(f"  offline VQF:              {v_wall:.3f} s wall ({v_cpu:.3f} s CPU)")
     print(f"  ratio smoother / VQF:     {s_wall / v_wall:.1f}x wall ({s_cpu / v_cpu:.1f}x CPU)")
+
+    if numpy_path:
+        def numpy_run() -> object:
+            return Smoother(samples, q0, use_jit=False).run()
+
+        n_wall, n_cpu, _ = _best(numpy_run, repeats)
+        print(f"  numpy fallback (Smoother.run): {n_wall:.3f} s wall ({n_cpu:.3f} s CPU)")
 
     # per-step breakdown of one more run (best-of is not meaningful per part)
     t0 = time.perf_counter()
@@ -121,15 +158,22 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--reference", action="store_true",
                         help="also run the old solver and compare the trajectories")
+    parser.add_argument("--numpy", action="store_true", help="also time the numpy fallback")
+    parser.add_argument("--cold", action="store_true",
+                        help="delete numba's cache of core.smoother_jit first (compile time)")
     args = parser.parse_args()
+    if args.cold:
+        for f in (ROOT / "core" / "__pycache__").glob("smoother_jit.*.nb[ic]"):
+            f.unlink()
+    print(f"numba import in a fresh interpreter: {_numba_import_seconds():.3f} s")
     print(f"load average before: {os.getloadavg()[0]:.2f} (2-core machine: "
           "figures are reliable below ~1.5)")
     recs = _recordings(args)
     if not recs:
         print("no recordings found")
         return 1
-    for name, samples in recs:
-        run_one(name, samples, args.repeats, args.reference)
+    for i, (name, samples) in enumerate(recs):
+        run_one(name, samples, args.repeats, args.reference, args.numpy, first=i == 0)
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")
     return 0
 

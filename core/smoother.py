@@ -71,7 +71,6 @@ import numpy as np
 from scipy.linalg import LinAlgError
 
 from core import quaternion as quat
-from core import smoother_jit
 from core.data import ImuSamples
 from core.errors import DataError, EstimationError
 from core.estimate_types import EstimateOptions, EstimateResult
@@ -115,6 +114,23 @@ class SmootherResult:
         return self.state.quat
 
 
+#: problems with at least this many samples run the numba-compiled pass when numba is installed
+#: (:mod:`core.smoother_jit`, imported on first use): the first use in a process costs
+#: ~0.25 s to import numba and ~0.2-0.35 s to load the cached machine code (4-5 s to compile
+#: it when the cache is empty), while it saves ~8 us per sample per solve (BROAD 01,
+#: 56,940 samples: 0.27 s CPU instead of 0.74-0.94 s). Smaller problems stay on numpy.
+JIT_MIN_SAMPLES = 20_000
+
+
+def _jit_module():
+    """:mod:`core.smoother_jit` if numba is importable (and not disabled), else None."""
+    try:
+        from core import smoother_jit
+    except ImportError:  # pragma: no cover - smoother_jit itself guards the numba import
+        return None
+    return smoother_jit if smoother_jit.AVAILABLE else None
+
+
 class Smoother:
     """Gauss-Newton smoother; step-wise like the PGD optimizer (``run(n)``, ``trajectory``).
 
@@ -125,11 +141,14 @@ class Smoother:
         q_init: optional (T, 4) initial trajectory (default: gyro integration from ``q0``).
         priors: optional :class:`OrientationPriors` (absolute orientations at some samples,
             e.g. from the camera); when given, the heading-gauge prior is dropped.
+        use_jit: run the numba-compiled pass (same model and result to rounding); default
+            (None): when numba is installed and there are >= :data:`JIT_MIN_SAMPLES`
+            samples. True without numba falls back to numpy.
     """
 
     def __init__(self, samples: ImuSamples, q0: np.ndarray,
                  params: SmootherParams | None = None, q_init: np.ndarray | None = None,
-                 priors: OrientationPriors | None = None) -> None:
+                 priors: OrientationPriors | None = None, use_jit: bool | None = None) -> None:
         self.params = params or SmootherParams()
         self.params.validate()
         T = len(samples)
@@ -153,8 +172,12 @@ class Smoother:
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self._work: np.ndarray | None = None  # band storage, reused by every iteration
-        #: whether the steps run the numba-compiled pass (:mod:`core.smoother_jit`)
-        self.use_jit = smoother_jit.AVAILABLE
+        if use_jit is None:
+            use_jit = T >= JIT_MIN_SAMPLES
+        self._jit = _jit_module() if use_jit else None
+        #: whether the steps run the numba-compiled pass (:mod:`core.smoother_jit`); setting it
+        #: to False switches to the numpy path
+        self.use_jit = self._jit is not None
         if self.use_jit:
             self._res: dict[str, np.ndarray] | None = None
             self.cost_history: list[float] = [self._jit_cost(self.state)]
@@ -181,9 +204,9 @@ class Smoother:
         return self._jargs
 
     def _jit_cost(self, st: SmootherState) -> float:
-        c = smoother_jit.cost(st.quat, st.velocity, st.gyro_bias, *self._jit_args())
+        c = self._jit.cost(st.quat, st.velocity, st.gyro_bias, *self._jit_args())
         if self._pb.prior_index.size:
-            c += smoother_jit.prior_terms(self._pb, st.quat)[3]
+            c += self._jit.prior_terms(self._pb, st.quat)[3]
         return float(c)
 
     def _jit_step(self) -> float:
@@ -198,14 +221,14 @@ class Smoother:
         gauge = np.zeros((3, 3))
         if pb.use_gauge:
             gauge = np.outer(pb.yaw_axis0, pb.yaw_axis0) / p.yaw_prior_std**2
-        smoother_jit.assemble(st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge,
+        self._jit.assemble(st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge,
                               band, g)
         if pb.prior_index.size:
-            idx, Hp, gp, _ = smoother_jit.prior_terms(pb, st.quat)
-            smoother_jit.add_priors(band, g, idx, Hp, gp)
+            idx, Hp, gp, _ = self._jit.prior_terms(pb, st.quat)
+            self._jit.add_priors(band, g, idx, Hp, gp)
         t1 = time.perf_counter()
         dx = np.negative(g)
-        info = smoother_jit.cholesky_solve(band, dx.reshape(-1))
+        info = self._jit.cholesky_solve(band, dx.reshape(-1))
         if info != 0:  # pragma: no cover - the priors keep H positive definite
             raise EstimationError("smoother: normal equations not positive definite "
                                   f"(banded Cholesky failed at row {info})")
@@ -217,7 +240,7 @@ class Smoother:
         qn, vn, bn = np.empty((T, 4)), np.empty((T, 3)), np.empty((T, 3))
         try:
             for _ in range(8):
-                smoother_jit.retract(st.quat, st.velocity, st.gyro_bias, dx, step, qn, vn, bn)
+                self._jit.retract(st.quat, st.velocity, st.gyro_bias, dx, step, qn, vn, bn)
                 trial = SmootherState(quat=qn, velocity=vn, gyro_bias=bn)
                 c = self._jit_cost(trial)
                 if np.isfinite(c) and c <= c0:
@@ -237,7 +260,7 @@ class Smoother:
 
     def step(self) -> float:
         """One Gauss-Newton iteration (with step halving if the cost rises); returns the cost."""
-        if self.use_jit:
+        if self.use_jit and self._jit is not None:
             return self._jit_step()
         p = self.params
         t0 = time.perf_counter()

@@ -3,7 +3,8 @@ evaluates the residuals and Jacobians and writes the band rows, a banded Cholesk
 factorisation + solve, and a fused retraction + cost for the line search.
 
 Same model, same band layout and the same solver order as :mod:`core.smoother_band` (the
-numpy path, used when numba is not importable: :data:`AVAILABLE`). The absolute-orientation
+numpy path, used when numba is not importable or the environment variable
+``IMU_PANORAMA_NO_NUMBA`` is set: :data:`AVAILABLE`). The absolute-orientation
 priors (few samples) are evaluated in numpy and added to the band afterwards.
 
 Band storage here is C-ordered ``(9 T, KD + 1)``: ``band[j, d] = H[j + d, j]`` (the transpose
@@ -15,6 +16,7 @@ until :func:`to_state_order`.
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -22,6 +24,8 @@ from core.smoother_model import G0, _huber_cost, _huber_weights, _qlog, _qmul
 from core.so3 import right_jacobian_inv
 
 try:  # pragma: no cover - depends on the installation
+    if os.environ.get("IMU_PANORAMA_NO_NUMBA"):
+        raise ImportError("IMU_PANORAMA_NO_NUMBA is set")
     from numba import njit
 
     AVAILABLE = True

@@ -117,8 +117,10 @@ def test_gauss_newton_matrix_matches_hessian_at_zero_residual(priors: bool) -> N
     np.testing.assert_allclose(H, num, rtol=1e-4, atol=1e-4 * np.abs(H).max())
 
 
-@pytest.mark.parametrize("with_priors", [False, True])
-def test_same_result_as_previous_solver_on_synthetic_rig(with_priors: bool) -> None:
+@pytest.mark.parametrize("with_priors,use_jit", [(False, False), (True, False), (False, True),
+                                                 (True, True)])
+def test_same_result_as_previous_solver_on_synthetic_rig(with_priors: bool,
+                                                         use_jit: bool) -> None:
     """The banded rewrite reproduces the old solve (issue 12: < 1e-6 rad)."""
     from core.calibration import calibrate
     from core.synthetic import make_rig
@@ -130,7 +132,7 @@ def test_same_result_as_previous_solver_on_synthetic_rig(with_priors: bool) -> N
     if with_priors:
         index = np.arange(0, len(samples), 400)
         pr = OrientationPriors(index, integrate(samples, q0)[index], np.full(index.size, 0.05))
-    new = Smoother(samples, q0, priors=pr).run()
+    new = Smoother(samples, q0, priors=pr, use_jit=use_jit).run()
     old = reference.reference_smooth(samples, q0, priors=pr)
     assert new.iterations >= 2
     assert np.max(quat.angle_between(new.quat, old)) < 1e-6
@@ -398,13 +400,14 @@ def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
 
 
 def test_numpy_fallback_gives_the_same_trajectory() -> None:
-    """Without numba (``use_jit = False``) the smoother takes the numpy path; both agree."""
+    """The numba pass and the numpy path (the fallback without numba) agree."""
     m = make_motion(duration=5.0, rate_hz=100.0, seed=4, gyro_noise=0.01,
                     gyro_bias=(0.01, 0.0, 0.0))
     q0 = initial_orientation(m.samples)
-    fast = Smoother(m.samples, q0)
-    slow = Smoother(m.samples, q0)
-    slow.use_jit = False
+    fast = Smoother(m.samples, q0, use_jit=True)
+    if not fast.use_jit:
+        pytest.skip("numba is not installed")
+    slow = Smoother(m.samples, q0, use_jit=False)
     a, b = fast.run(), slow.run()
     assert a.iterations == b.iterations >= 2
     assert np.max(quat.angle_between(a.quat, b.quat)) < 1e-6
