@@ -386,11 +386,13 @@ def cholesky_solve(ab, b):  # pragma: no cover - compiled
                 lij = ab[j, i]
                 for k in range(i, kn + 1):
                     ab[j + i, k - i] -= ab[j, k] * lij
-    for j in range(n - 1, -1, -1):  # L^T x = y
-        s = b[j]
+    for j in range(n - 1, -1, -1):  # L^T x = y; the term of x[j + 1] last (shorter chain)
         kn = min(KD, n - 1 - j)
-        for d in range(1, kn + 1):
+        s = b[j]
+        for d in range(2, kn + 1):
             s -= ab[j, d] * b[j + d]
+        if kn >= 1:
+            s -= ab[j, 1] * b[j + 1]
         b[j] = s / ab[j, 0]
     return 0
 
