@@ -85,6 +85,7 @@ from core.smoother_model import (
     _cost,
     _residuals,
     _retract,
+    add_band_terms,
 )
 
 __all__ = ["BLOCK", "G0", "KD", "NormalEquations", "OrientationPriors", "Smoother",
@@ -159,8 +160,17 @@ class Smoother:
         if np.any(np.diff(samples.ts) <= 0):
             raise DataError(samples.source, "timestamps must be strictly increasing")
         q0 = quat.normalize(np.asarray(q0, dtype=np.float64))
-        self._pb = _build_problem(samples, q0, self.params, priors)
-        if q_init is None:
+        if use_jit is None:
+            use_jit = T >= JIT_MIN_SAMPLES
+        self._jit = _jit_module() if use_jit else None
+        # the compiled pass does not read the numpy assembly's per-sample 3 x 3 terms
+        self._pb = _build_problem(samples, q0, self.params, priors,
+                                  band_terms=self._jit is None)
+        if q_init is None and self._jit is not None:
+            qi = np.empty((T, 4))
+            gyro = np.ascontiguousarray(samples.gyro, dtype=np.float64)  # as measured
+            self._jit.integrate(np.ascontiguousarray(self._pb.tau), gyro, q0, qi)
+        elif q_init is None:
             from core.integration import integrate
 
             qi = np.asarray(integrate(samples, q0), dtype=np.float64)
@@ -172,9 +182,6 @@ class Smoother:
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self._work: np.ndarray | None = None  # band storage, reused by every iteration
-        if use_jit is None:
-            use_jit = T >= JIT_MIN_SAMPLES
-        self._jit = _jit_module() if use_jit else None
         #: whether the steps run the numba-compiled pass (:mod:`core.smoother_jit`); setting it
         #: to False switches to the numpy path
         self.use_jit = self._jit is not None
@@ -266,6 +273,7 @@ class Smoother:
         t0 = time.perf_counter()
         if self._work is None:
             self._work = np.empty((self.state.quat.shape[0], BLOCK, KD + 1))
+            add_band_terms(self._pb)  # left out when the problem was built for the jit path
         ne = _normal_equations(self._pb, self.state, p, self._res, self._work)
         t1 = time.perf_counter()
         try:

@@ -151,6 +151,33 @@ def cost(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, huber_k
 
 
 @njit(**_JIT)
+def integrate(tau, gyro, q0, out):  # pragma: no cover - compiled
+    """Plain gyro integration into ``out`` ((T, 4) wxyz body -> world): ``q_{t+1} = q_t o
+    Exp(tau_t w_t)`` from ``q0`` (unit), each row normalised; the sequential form of
+    :func:`core.integration.integrate_gyro` (same products, rounding aside)."""
+    pw, px, py, pz = q0[0], q0[1], q0[2], q0[3]
+    out[0, 0], out[0, 1], out[0, 2], out[0, 3] = pw, px, py, pz
+    for t in range(out.shape[0] - 1):
+        h0 = 0.5 * tau[t] * gyro[t, 0]
+        h1 = 0.5 * tau[t] * gyro[t, 1]
+        h2 = 0.5 * tau[t] * gyro[t, 2]
+        n2 = h0 * h0 + h1 * h1 + h2 * h2
+        if n2 < 1e-12:
+            k, rw = 1.0 - n2 / 6.0, 1.0 - n2 / 2.0
+        else:
+            n = math.sqrt(n2)
+            k, rw = math.sin(n) / n, math.cos(n)
+        rx, ry, rz = h0 * k, h1 * k, h2 * k
+        a = pw * rw - px * rx - py * ry - pz * rz
+        b = pw * rx + px * rw + py * rz - pz * ry
+        c = pw * ry - px * rz + py * rw + pz * rx
+        d = pw * rz + px * ry - py * rx + pz * rw
+        pw, px, py, pz = a, b, c, d
+        n = math.sqrt(a * a + b * b + c * c + d * d)
+        out[t + 1, 0], out[t + 1, 1], out[t + 1, 2], out[t + 1, 3] = a / n, b / n, c / n, d / n
+
+
+@njit(**_JIT)
 def retract(q, v, bg, dx, step, q_out, v_out, bg_out):  # pragma: no cover - compiled
     """``q <- q o Exp(step dtheta)`` (normalised), v, bg += step d(.); dx in solver order."""
     T = q.shape[0]

@@ -248,7 +248,10 @@ class _Problem:
 
 
 def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
-                   priors: OrientationPriors | None = None) -> _Problem:
+                   priors: OrientationPriors | None = None, band_terms: bool = True
+                   ) -> _Problem:
+    """The fixed data of the problem. ``band_terms=False`` leaves out the per-sample 3 x 3
+    accelerometer matrices that only the numpy assembly reads (:func:`add_band_terms`)."""
     ts = np.asarray(samples.ts, dtype=np.float64)
     tau = np.diff(ts)
     T = ts.shape[0]
@@ -278,13 +281,8 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
                  "prior_quat_inv": quat.conjugate(q_target), "prior_info": info,
                  "prior_k": float(priors.huber_k)}
     acc = np.asarray(samples.acc[:-1], dtype=np.float64)
-    acc_cross2 = -acc[:, :, None] * acc[:, None, :]
-    for k in range(3):
-        acc_cross2[:, k, k] += np.sum(acc * acc, -1)
-    return _Problem(
-        acc_hat=hat(acc),
+    pb = _Problem(
         acc_soa=np.ascontiguousarray(acc.T),
-        acc_cross2=acc_cross2,
         tau=tau,
         gyro={"start": gyro[:-1], "mid": 0.5 * (gyro[:-1] + gyro[1:]),
               "end": gyro[1:]}[p.gyro_timing],  # (T-1, 3) rate of each step
@@ -296,6 +294,22 @@ def _build_problem(samples: ImuSamples, q0: np.ndarray, p: SmootherParams,
         yaw_axis0=quat.rotate(quat.conjugate(q0), _E3),
         **extra,  # type: ignore[arg-type]
     )
+    if band_terms:
+        add_band_terms(pb)
+    return pb
+
+
+def add_band_terms(pb: _Problem) -> None:
+    """Fill ``pb.acc_hat`` ([a]x) and ``pb.acc_cross2`` ([a]x^T [a]x), (T-1, 3, 3) each, used
+    by the numpy assembly (:mod:`core.smoother_band`); no-op when already there."""
+    acc = pb.acc
+    if pb.acc_hat.shape[0] == acc.shape[0]:
+        return
+    acc_cross2 = -acc[:, :, None] * acc[:, None, :]
+    for k in range(3):
+        acc_cross2[:, k, k] += np.sum(acc * acc, -1)
+    object.__setattr__(pb, "acc_hat", hat(acc))  # frozen dataclass: filled once, lazily
+    object.__setattr__(pb, "acc_cross2", acc_cross2)
 
 
 def _conj_mul(a: tuple, b: tuple) -> tuple:
