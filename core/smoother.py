@@ -187,7 +187,8 @@ class Smoother:
         self.use_jit = self._jit is not None
         if self.use_jit:
             self._res: dict[str, np.ndarray] | None = None
-            self.cost_history: list[float] = [self._jit_cost(self.state)]
+            # the assembly at the initial state gives its cost and serves the first step
+            self.cost_history: list[float] = [self._jit_assemble()]
         else:
             self._res = _residuals(self._pb, self.state)  # residuals of self.state
             self.cost_history = [_cost(self._pb, self.state, self.params, self._res)]
@@ -216,26 +217,50 @@ class Smoother:
             c += self._jit.prior_terms(self._pb, st.quat)[3]
         return float(c)
 
-    def _jit_step(self) -> float:
-        """:meth:`step` through the compiled pass (same model and solver order)."""
+    def _jit_assemble(self) -> float:
+        """Assemble the compiled pass's band and gradient at ``self.state`` (with the priors);
+        returns the cost there (== :meth:`_jit_cost`). The band then stays valid for the
+        next :meth:`_jit_step` until the factorisation overwrites it."""
         p, pb, st = self.params, self._pb, self.state
         T = st.quat.shape[0]
-        t0 = time.perf_counter()
-        if not hasattr(self, "_jband"):  # band storage and gradient, reused by every step
+        if not hasattr(self, "_jband"):  # band storage, gradient and step, reused
             self._jband = np.empty((T * BLOCK, KD + 1))
             self._jgrad = np.empty((T, BLOCK))
-        band, g = self._jband, self._jgrad
+            self._jdx = np.empty((T, BLOCK))
         gauge = np.zeros((3, 3))
         if pb.use_gauge:
             gauge = np.outer(pb.yaw_axis0, pb.yaw_axis0) / p.yaw_prior_std**2
-        self._jit.assemble(st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge,
-                              band, g)
+        # without priors the factorisation + forward substitution run inside the assembly
+        self._jfactored = not pb.prior_index.size
+        c, self._jinfo = self._jit.assemble(
+            st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge, self._jband,
+            self._jgrad, self._jdx.reshape(-1), self._jfactored)
         if pb.prior_index.size:
-            idx, Hp, gp, _ = self._jit.prior_terms(pb, st.quat)
-            self._jit.add_priors(band, g, idx, Hp, gp)
+            idx, Hp, gp, cp = self._jit.prior_terms(pb, st.quat)
+            self._jit.add_priors(self._jband, self._jgrad, idx, Hp, gp)
+            c += cp
+        self._jassembled = True
+        return float(c)
+
+    def _jit_step(self) -> float:
+        """:meth:`step` through the compiled pass (same model and solver order). The first
+        step reuses the assembly done for the initial cost in ``__init__``."""
+        p, st = self.params, self.state
+        T = st.quat.shape[0]
+        t0 = time.perf_counter()
+        if not self._jassembled:
+            self._jit_assemble()
+        self._jassembled = False  # the factorisation below overwrites the band
+        band, g = self._jband, self._jgrad
         t1 = time.perf_counter()
-        dx = np.negative(g)
-        info = self._jit.cholesky_solve(band, dx.reshape(-1))
+        dx = self._jdx  # the step, solved in place (used before the next assembly)
+        if self._jfactored:  # factorised + forward-substituted by the assembly
+            info = self._jinfo
+            if info == 0:
+                self._jit.back_substitute(band, dx.reshape(-1))
+        else:
+            np.negative(g, out=dx)
+            info = self._jit.cholesky_solve(band, dx.reshape(-1))
         if info != 0:  # pragma: no cover - the priors keep H positive definite
             raise EstimationError("smoother: normal equations not positive definite "
                                   f"(banded Cholesky failed at row {info})")

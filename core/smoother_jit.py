@@ -206,10 +206,16 @@ def retract(q, v, bg, dx, step, q_out, v_out, bg_out):  # pragma: no cover - com
 
 @njit(**_JIT)
 def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, huber_k,
-             bias_info, gauge, band, g):  # pragma: no cover - compiled
+             bias_info, gauge, band, g, b, factor):  # pragma: no cover - compiled
     """Fill ``band`` ((9 T, KD + 1), C order) and ``g`` ((T, 9), solver order) with the
     Gauss-Newton system at (q, v, bg), without the orientation priors. ``gauge`` is (3, 3),
-    the heading-gauge information on sample 0's orientation (zeros when dropped)."""
+    the heading-gauge information on sample 0's orientation (zeros when dropped).
+    With ``factor`` (no priors to add), the factorisation and forward substitution of
+    :func:`cholesky_solve` on ``b = -g`` (flat (9 T,)) follow the assembly two samples behind,
+    while the rows they touch are in cache (same operations in the same order, the same
+    result to the bit); :func:`back_substitute` then finishes the solve. Returns the cost at
+    (q, v, bg), the same number as :func:`cost` (same terms in the same order), and 0 or the
+    1-based row where ``H`` is not positive definite."""
     T = q.shape[0]
     D = np.zeros((9, 9))  # H[block t, block t] being completed
     Dn = np.zeros((9, 9))  # contributions to H[block t+1, block t+1]
@@ -222,6 +228,12 @@ def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, hub
     Jr = np.empty((3, 3))
     C = np.empty((3, 3))
     g[:, :] = 0.0
+    lrow = np.empty(KD + 1)  # factorisation scratch
+    info = 0
+    cm = 0.0  # cost terms, summed as in cost()
+    cv = 0.0
+    cp = 0.0
+    cb = 0.0
     for i in range(3):
         for j in range(3):
             D[_TH + i, _TH + j] += gauge[i, j]
@@ -231,11 +243,18 @@ def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, hub
         O[:, :] = 0.0
         Dn[:, :] = 0.0
         wvp = w_vprior[t]
+        cp += wvp * (v[t, 0] ** 2 + v[t, 1] ** 2 + v[t, 2] ** 2)
         for i in range(3):
             D[_V + i, _V + i] += wvp
             g[t, _V + i] += wvp * v[t, i]
         if t < T - 1:
             r0, r1, r2, p0, p1, p2, v0, v1, v2 = _step_residuals(t, q, v, bg, tau, gyro, acc)
+            cm += w_motion[t] * (r0 * r0 + r1 * r1 + r2 * r2)
+            cv += _huber_c(w_vel[t] * (v0 * v0 + v1 * v1 + v2 * v2), huber_k)
+            d0 = bg[t + 1, 0] - bg[t, 0]
+            d1 = bg[t + 1, 1] - bg[t, 1]
+            d2 = bg[t + 1, 2] - bg[t, 2]
+            cb += w_bg_walk[t] * (d0 * d0 + d1 * d1 + d2 * d2)
             # --- motion: d/dth_t = -Jl^-1(r) E^T, d/dbg_t = tau Jl^-1(r) Jr(phi),
             # d/dth_{t+1} = Jr^-1(r)
             th2 = r0 * r0 + r1 * r1 + r2 * r2
@@ -376,17 +395,27 @@ def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, hub
         for i in range(9):
             for j in range(9):
                 D[i, j] = Dn[i, j]
+        if factor and info == 0:  # g[t] is complete; columns of t - 2 reach rows of t
+            for i in range(9):
+                b[9 * t + i] = -g[t, i]
+            if t >= 2:
+                info = _factor_columns(band, b, 9 * (t - 2), 9 * (t - 1), lrow)
+    if factor and info == 0:
+        info = _factor_columns(band, b, max(0, 9 * (T - 2)), 9 * T, lrow)
+    c = 0.5 * cm + cv + 0.5 * cp + 0.5 * cb
+    c += 0.5 * (bg[0, 0] ** 2 + bg[0, 1] ** 2 + bg[0, 2] ** 2) * bias_info
+    return c, info
 
 
 @njit(**_JIT)
-def cholesky_solve(ab, b):  # pragma: no cover - compiled
-    """Solve ``H x = b`` in place (``b`` flat (n,)) by a lower banded Cholesky factorisation
-    of ``ab`` ((n, KD + 1), C order, ``ab[j, d] = H[j + d, j]``; overwritten by the factor),
-    the forward substitution fused into the factorisation (one pass over the band less).
-    Returns 0, or the 1-based row where ``H`` is not positive definite."""
+def _factor_columns(ab, b, j0, j1, row):  # pragma: no cover - compiled
+    """Columns ``j0 .. j1 - 1`` of the lower banded Cholesky factorisation of ``ab`` (in
+    place, see :func:`cholesky_solve`), each with its step of the forward substitution
+    ``L y = b`` (``b`` flat, in place). Column ``j`` reads and updates rows ``j .. j + KD``
+    only. ``row`` is (KD + 1,) scratch. Returns 0, or the 1-based row where ``H`` is not
+    positive definite."""
     n = ab.shape[0]
-    row = np.empty(KD + 1)
-    for j in range(n):
+    for j in range(j0, j1):
         ajj = ab[j, 0]
         if not ajj > 0.0:
             return j + 1
@@ -413,7 +442,14 @@ def cholesky_solve(ab, b):  # pragma: no cover - compiled
                 lij = ab[j, i]
                 for k in range(i, kn + 1):
                     ab[j + i, k - i] -= ab[j, k] * lij
-    for j in range(n - 1, -1, -1):  # L^T x = y; the term of x[j + 1] last (shorter chain)
+    return 0
+
+
+@njit(**_JIT)
+def back_substitute(ab, b):  # pragma: no cover - compiled
+    """``L^T x = y`` in place (``b`` flat holds y, then x); ``ab`` holds the factor."""
+    n = ab.shape[0]
+    for j in range(n - 1, -1, -1):  # the term of x[j + 1] last (shorter chain)
         kn = min(KD, n - 1 - j)
         s = b[j]
         for d in range(2, kn + 1):
@@ -421,7 +457,18 @@ def cholesky_solve(ab, b):  # pragma: no cover - compiled
         if kn >= 1:
             s -= ab[j, 1] * b[j + 1]
         b[j] = s / ab[j, 0]
-    return 0
+
+
+@njit(**_JIT)
+def cholesky_solve(ab, b):  # pragma: no cover - compiled
+    """Solve ``H x = b`` in place (``b`` flat (n,)) by a lower banded Cholesky factorisation
+    of ``ab`` ((n, KD + 1), C order, ``ab[j, d] = H[j + d, j]``; overwritten by the factor),
+    the forward substitution fused into the factorisation (one pass over the band less).
+    Returns 0, or the 1-based row where ``H`` is not positive definite."""
+    info = _factor_columns(ab, b, 0, ab.shape[0], np.empty(KD + 1))
+    if info == 0:
+        back_substitute(ab, b)
+    return info
 
 
 def prior_terms(pb, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

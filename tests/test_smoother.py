@@ -380,8 +380,10 @@ def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
         else np.zeros((3, 3))
     args = (pb.tau, pb.gyro, pb.acc, pb.w_motion, pb.w_vel, pb.w_vprior, pb.w_bg_walk,
             p.huber_k, 1.0 / p.gyro_bias_std**2)
-    jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band, g)
+    c_asm, info = jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band, g,
+                               np.empty(T * BLOCK), False)
     c = jit.cost(st.quat, st.velocity, st.gyro_bias, *args)
+    assert info == 0 and c_asm == c  # the assembly's cost is the cost pass's, to the bit
     if priors:
         idx, Hp, gp, cp = jit.prior_terms(pb, st.quat)
         jit.add_priors(band, g, idx, Hp, gp)
@@ -397,6 +399,14 @@ def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
     H, xs = ne.dense(), jit.to_state_order(x.reshape(T, BLOCK)).reshape(-1)
     resid = H @ xs + ne.grad.reshape(-1)
     assert np.abs(resid).max() < 1e-12 * np.abs(H).max() * np.abs(xs).max()
+    if not priors:  # the factorisation fused into the assembly: the same step to the bit
+        band2, y = np.empty_like(band), np.empty(T * BLOCK)
+        _, info = jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band2,
+                               np.empty((T, BLOCK)), y, True)
+        jit.back_substitute(band2, y)
+        assert info == 0
+        np.testing.assert_array_equal(y, x)
+        np.testing.assert_array_equal(band2, band)
 
 
 def test_numpy_fallback_gives_the_same_trajectory() -> None:
