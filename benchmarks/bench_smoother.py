@@ -10,7 +10,9 @@ reports as ``estimate_seconds``: problem set-up, initial integration and the Gau
 iterations), offline VQF's time on the same samples (``core.baselines.vqf_offline``, the C++
 ``vqf.offlineVQF``), their ratio, and the smoother's per-step breakdown (assembly of the
 banded normal equations / banded Cholesky factorisation + solve / line search: retraction,
-residuals and cost of the trial steps). Figures are the best of ``--repeats`` runs, wall clock
+residuals and cost of the trial steps; on the compiled path without priors the factorisation
+and forward substitution run inside the assembly, "solve" is the back substitution, and the
+first step's assembly is part of the set-up). Figures are the best of ``--repeats`` runs, wall clock
 and CPU time (``time.process_time``, less sensitive to other processes on a shared machine);
 the load average before and after is printed: compare ratios within one run.
 

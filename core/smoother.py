@@ -194,7 +194,9 @@ class Smoother:
             self.cost_history = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
-        #: wall seconds spent so far in assembly, factorisation + solve, and line search
+        #: wall seconds spent so far in assembly, factorisation + solve, and line search (the
+        #: compiled pass without priors factorises inside the assembly; its first assembly is
+        #: done here, in __init__)
         self.timings: dict[str, float] = {"assembly": 0.0, "solve": 0.0, "line_search": 0.0}
 
     @property

@@ -1,6 +1,8 @@
-"""The smoother's Gauss-Newton step compiled with numba (float64): one pass per sample that
-evaluates the residuals and Jacobians and writes the band rows, a banded Cholesky
-factorisation + solve, and a fused retraction + cost for the line search.
+"""The smoother's Gauss-Newton step compiled with numba (float64): the initial gyro
+integration; one pass over the samples that evaluates the residuals, Jacobians and cost and
+writes the band rows, with the banded Cholesky factorisation + forward substitution following
+a few rows behind (or, with priors, run after them are added); the back substitution; and a
+retraction and a cost pass for the line search.
 
 Same model, same band layout and the same solver order as :mod:`core.smoother_band` (the
 numpy path, used when numba is not importable or the environment variable
