@@ -409,15 +409,21 @@ def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
         np.testing.assert_array_equal(band2, band)
 
 
-def test_numpy_fallback_gives_the_same_trajectory() -> None:
-    """The numba pass and the numpy path (the fallback without numba) agree."""
+@pytest.mark.parametrize("priors", [False, True])
+def test_numpy_fallback_gives_the_same_trajectory(priors: bool) -> None:
+    """The numba pass (with the factorisation fused into the assembly, or, with priors, the
+    separate solve) and the numpy path (the fallback without numba) agree."""
     m = make_motion(duration=5.0, rate_hz=100.0, seed=4, gyro_noise=0.01,
                     gyro_bias=(0.01, 0.0, 0.0))
     q0 = initial_orientation(m.samples)
-    fast = Smoother(m.samples, q0, use_jit=True)
+    pr = None
+    if priors:
+        index = np.array([50, 250, 450])
+        pr = OrientationPriors(index, m.truth[index], np.array([0.01, 0.02, 0.05]))
+    fast = Smoother(m.samples, q0, use_jit=True, priors=pr)
     if not fast.use_jit:
         pytest.skip("numba is not installed")
-    slow = Smoother(m.samples, q0, use_jit=False)
+    slow = Smoother(m.samples, q0, use_jit=False, priors=pr)
     a, b = fast.run(), slow.run()
     assert a.iterations == b.iterations >= 2
     assert np.max(quat.angle_between(a.quat, b.quat)) < 1e-6
