@@ -85,6 +85,7 @@ from core.smoother_model import (
     _cost,
     _residuals,
     _retract,
+    add_band_terms,
 )
 
 __all__ = ["BLOCK", "G0", "KD", "NormalEquations", "OrientationPriors", "Smoother",
@@ -159,8 +160,17 @@ class Smoother:
         if np.any(np.diff(samples.ts) <= 0):
             raise DataError(samples.source, "timestamps must be strictly increasing")
         q0 = quat.normalize(np.asarray(q0, dtype=np.float64))
-        self._pb = _build_problem(samples, q0, self.params, priors)
-        if q_init is None:
+        if use_jit is None:
+            use_jit = T >= JIT_MIN_SAMPLES
+        self._jit = _jit_module() if use_jit else None
+        # the compiled pass does not read the numpy assembly's per-sample 3 x 3 terms
+        self._pb = _build_problem(samples, q0, self.params, priors,
+                                  band_terms=self._jit is None)
+        if q_init is None and self._jit is not None:
+            qi = np.empty((T, 4))
+            gyro = np.ascontiguousarray(samples.gyro, dtype=np.float64)  # as measured
+            self._jit.integrate(np.ascontiguousarray(self._pb.tau), gyro, q0, qi)
+        elif q_init is None:
             from core.integration import integrate
 
             qi = np.asarray(integrate(samples, q0), dtype=np.float64)
@@ -172,21 +182,21 @@ class Smoother:
         z = np.zeros((T, 3))
         self.state = SmootherState(quat=qi, velocity=z.copy(), gyro_bias=z.copy())
         self._work: np.ndarray | None = None  # band storage, reused by every iteration
-        if use_jit is None:
-            use_jit = T >= JIT_MIN_SAMPLES
-        self._jit = _jit_module() if use_jit else None
         #: whether the steps run the numba-compiled pass (:mod:`core.smoother_jit`); setting it
         #: to False switches to the numpy path
         self.use_jit = self._jit is not None
         if self.use_jit:
             self._res: dict[str, np.ndarray] | None = None
-            self.cost_history: list[float] = [self._jit_cost(self.state)]
+            # the assembly at the initial state gives its cost and serves the first step
+            self.cost_history: list[float] = [self._jit_assemble()]
         else:
             self._res = _residuals(self._pb, self.state)  # residuals of self.state
             self.cost_history = [_cost(self._pb, self.state, self.params, self._res)]
         self.iterations = 0
         self.converged = False
-        #: wall seconds spent so far in assembly, factorisation + solve, and line search
+        #: wall seconds spent so far in assembly, factorisation + solve, and line search (the
+        #: compiled pass without priors factorises inside the assembly; its first assembly is
+        #: done here, in __init__)
         self.timings: dict[str, float] = {"assembly": 0.0, "solve": 0.0, "line_search": 0.0}
 
     @property
@@ -209,26 +219,50 @@ class Smoother:
             c += self._jit.prior_terms(self._pb, st.quat)[3]
         return float(c)
 
-    def _jit_step(self) -> float:
-        """:meth:`step` through the compiled pass (same model and solver order)."""
+    def _jit_assemble(self) -> float:
+        """Assemble the compiled pass's band and gradient at ``self.state`` (with the priors);
+        returns the cost there (== :meth:`_jit_cost`). The band then stays valid for the
+        next :meth:`_jit_step` until the factorisation overwrites it."""
         p, pb, st = self.params, self._pb, self.state
         T = st.quat.shape[0]
-        t0 = time.perf_counter()
-        if not hasattr(self, "_jband"):  # band storage and gradient, reused by every step
+        if not hasattr(self, "_jband"):  # band storage, gradient and step, reused
             self._jband = np.empty((T * BLOCK, KD + 1))
             self._jgrad = np.empty((T, BLOCK))
-        band, g = self._jband, self._jgrad
+            self._jdx = np.empty((T, BLOCK))
         gauge = np.zeros((3, 3))
         if pb.use_gauge:
             gauge = np.outer(pb.yaw_axis0, pb.yaw_axis0) / p.yaw_prior_std**2
-        self._jit.assemble(st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge,
-                              band, g)
+        # without priors the factorisation + forward substitution run inside the assembly
+        self._jfactored = not pb.prior_index.size
+        c, self._jinfo = self._jit.assemble(
+            st.quat, st.velocity, st.gyro_bias, *self._jit_args(), gauge, self._jband,
+            self._jgrad, self._jdx.reshape(-1), self._jfactored)
         if pb.prior_index.size:
-            idx, Hp, gp, _ = self._jit.prior_terms(pb, st.quat)
-            self._jit.add_priors(band, g, idx, Hp, gp)
+            idx, Hp, gp, cp = self._jit.prior_terms(pb, st.quat)
+            self._jit.add_priors(self._jband, self._jgrad, idx, Hp, gp)
+            c += cp
+        self._jassembled = True
+        return float(c)
+
+    def _jit_step(self) -> float:
+        """:meth:`step` through the compiled pass (same model and solver order). The first
+        step reuses the assembly done for the initial cost in ``__init__``."""
+        p, st = self.params, self.state
+        T = st.quat.shape[0]
+        t0 = time.perf_counter()
+        if not self._jassembled:
+            self._jit_assemble()
+        self._jassembled = False  # the factorisation below overwrites the band
+        band, g = self._jband, self._jgrad
         t1 = time.perf_counter()
-        dx = np.negative(g)
-        info = self._jit.cholesky_solve(band, dx.reshape(-1))
+        dx = self._jdx  # the step, solved in place (used before the next assembly)
+        if self._jfactored:  # factorised + forward-substituted by the assembly
+            info = self._jinfo
+            if info == 0:
+                self._jit.back_substitute(band, dx.reshape(-1))
+        else:
+            np.negative(g, out=dx)
+            info = self._jit.cholesky_solve(band, dx.reshape(-1))
         if info != 0:  # pragma: no cover - the priors keep H positive definite
             raise EstimationError("smoother: normal equations not positive definite "
                                   f"(banded Cholesky failed at row {info})")
@@ -266,6 +300,7 @@ class Smoother:
         t0 = time.perf_counter()
         if self._work is None:
             self._work = np.empty((self.state.quat.shape[0], BLOCK, KD + 1))
+            add_band_terms(self._pb)  # left out when the problem was built for the jit path
         ne = _normal_equations(self._pb, self.state, p, self._res, self._work)
         t1 = time.perf_counter()
         try:

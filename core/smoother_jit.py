@@ -1,6 +1,8 @@
-"""The smoother's Gauss-Newton step compiled with numba (float64): one pass per sample that
-evaluates the residuals and Jacobians and writes the band rows, a banded Cholesky
-factorisation + solve, and a fused retraction + cost for the line search.
+"""The smoother's Gauss-Newton step compiled with numba (float64): the initial gyro
+integration; one pass over the samples that evaluates the residuals, Jacobians and cost and
+writes the band rows, with the banded Cholesky factorisation + forward substitution following
+a few rows behind (or, with priors, run after them are added); the back substitution; and a
+retraction and a cost pass for the line search.
 
 Same model, same band layout and the same solver order as :mod:`core.smoother_band` (the
 numpy path, used when numba is not importable or the environment variable
@@ -151,6 +153,33 @@ def cost(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, huber_k
 
 
 @njit(**_JIT)
+def integrate(tau, gyro, q0, out):  # pragma: no cover - compiled
+    """Plain gyro integration into ``out`` ((T, 4) wxyz body -> world): ``q_{t+1} = q_t o
+    Exp(tau_t w_t)`` from ``q0`` (unit), each row normalised; the sequential form of
+    :func:`core.integration.integrate_gyro` (same products, rounding aside)."""
+    pw, px, py, pz = q0[0], q0[1], q0[2], q0[3]
+    out[0, 0], out[0, 1], out[0, 2], out[0, 3] = pw, px, py, pz
+    for t in range(out.shape[0] - 1):
+        h0 = 0.5 * tau[t] * gyro[t, 0]
+        h1 = 0.5 * tau[t] * gyro[t, 1]
+        h2 = 0.5 * tau[t] * gyro[t, 2]
+        n2 = h0 * h0 + h1 * h1 + h2 * h2
+        if n2 < 1e-12:
+            k, rw = 1.0 - n2 / 6.0, 1.0 - n2 / 2.0
+        else:
+            n = math.sqrt(n2)
+            k, rw = math.sin(n) / n, math.cos(n)
+        rx, ry, rz = h0 * k, h1 * k, h2 * k
+        a = pw * rw - px * rx - py * ry - pz * rz
+        b = pw * rx + px * rw + py * rz - pz * ry
+        c = pw * ry - px * rz + py * rw + pz * rx
+        d = pw * rz + px * ry - py * rx + pz * rw
+        pw, px, py, pz = a, b, c, d
+        n = math.sqrt(a * a + b * b + c * c + d * d)
+        out[t + 1, 0], out[t + 1, 1], out[t + 1, 2], out[t + 1, 3] = a / n, b / n, c / n, d / n
+
+
+@njit(**_JIT)
 def retract(q, v, bg, dx, step, q_out, v_out, bg_out):  # pragma: no cover - compiled
     """``q <- q o Exp(step dtheta)`` (normalised), v, bg += step d(.); dx in solver order."""
     T = q.shape[0]
@@ -179,10 +208,16 @@ def retract(q, v, bg, dx, step, q_out, v_out, bg_out):  # pragma: no cover - com
 
 @njit(**_JIT)
 def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, huber_k,
-             bias_info, gauge, band, g):  # pragma: no cover - compiled
+             bias_info, gauge, band, g, b, factor):  # pragma: no cover - compiled
     """Fill ``band`` ((9 T, KD + 1), C order) and ``g`` ((T, 9), solver order) with the
     Gauss-Newton system at (q, v, bg), without the orientation priors. ``gauge`` is (3, 3),
-    the heading-gauge information on sample 0's orientation (zeros when dropped)."""
+    the heading-gauge information on sample 0's orientation (zeros when dropped).
+    With ``factor`` (no priors to add), the factorisation and forward substitution of
+    :func:`cholesky_solve` on ``b = -g`` (flat (9 T,)) follow the assembly two samples behind,
+    while the rows they touch are in cache (same operations in the same order, the same
+    result to the bit); :func:`back_substitute` then finishes the solve. Returns the cost at
+    (q, v, bg), the same number as :func:`cost` (same terms in the same order), and 0 or the
+    1-based row where ``H`` is not positive definite."""
     T = q.shape[0]
     D = np.zeros((9, 9))  # H[block t, block t] being completed
     Dn = np.zeros((9, 9))  # contributions to H[block t+1, block t+1]
@@ -195,6 +230,12 @@ def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, hub
     Jr = np.empty((3, 3))
     C = np.empty((3, 3))
     g[:, :] = 0.0
+    lrow = np.empty(KD + 1)  # factorisation scratch
+    info = 0
+    cm = 0.0  # cost terms, summed as in cost()
+    cv = 0.0
+    cp = 0.0
+    cb = 0.0
     for i in range(3):
         for j in range(3):
             D[_TH + i, _TH + j] += gauge[i, j]
@@ -204,11 +245,18 @@ def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, hub
         O[:, :] = 0.0
         Dn[:, :] = 0.0
         wvp = w_vprior[t]
+        cp += wvp * (v[t, 0] ** 2 + v[t, 1] ** 2 + v[t, 2] ** 2)
         for i in range(3):
             D[_V + i, _V + i] += wvp
             g[t, _V + i] += wvp * v[t, i]
         if t < T - 1:
             r0, r1, r2, p0, p1, p2, v0, v1, v2 = _step_residuals(t, q, v, bg, tau, gyro, acc)
+            cm += w_motion[t] * (r0 * r0 + r1 * r1 + r2 * r2)
+            cv += _huber_c(w_vel[t] * (v0 * v0 + v1 * v1 + v2 * v2), huber_k)
+            d0 = bg[t + 1, 0] - bg[t, 0]
+            d1 = bg[t + 1, 1] - bg[t, 1]
+            d2 = bg[t + 1, 2] - bg[t, 2]
+            cb += w_bg_walk[t] * (d0 * d0 + d1 * d1 + d2 * d2)
             # --- motion: d/dth_t = -Jl^-1(r) E^T, d/dbg_t = tau Jl^-1(r) Jr(phi),
             # d/dth_{t+1} = Jr^-1(r)
             th2 = r0 * r0 + r1 * r1 + r2 * r2
@@ -349,17 +397,27 @@ def assemble(q, v, bg, tau, gyro, acc, w_motion, w_vel, w_vprior, w_bg_walk, hub
         for i in range(9):
             for j in range(9):
                 D[i, j] = Dn[i, j]
+        if factor and info == 0:  # g[t] is complete; columns of t - 2 reach rows of t
+            for i in range(9):
+                b[9 * t + i] = -g[t, i]
+            if t >= 2:
+                info = _factor_columns(band, b, 9 * (t - 2), 9 * (t - 1), lrow)
+    if factor and info == 0:
+        info = _factor_columns(band, b, max(0, 9 * (T - 2)), 9 * T, lrow)
+    c = 0.5 * cm + cv + 0.5 * cp + 0.5 * cb
+    c += 0.5 * (bg[0, 0] ** 2 + bg[0, 1] ** 2 + bg[0, 2] ** 2) * bias_info
+    return c, info
 
 
 @njit(**_JIT)
-def cholesky_solve(ab, b):  # pragma: no cover - compiled
-    """Solve ``H x = b`` in place (``b`` flat (n,)) by a lower banded Cholesky factorisation
-    of ``ab`` ((n, KD + 1), C order, ``ab[j, d] = H[j + d, j]``; overwritten by the factor),
-    the forward substitution fused into the factorisation (one pass over the band less).
-    Returns 0, or the 1-based row where ``H`` is not positive definite."""
+def _factor_columns(ab, b, j0, j1, row):  # pragma: no cover - compiled
+    """Columns ``j0 .. j1 - 1`` of the lower banded Cholesky factorisation of ``ab`` (in
+    place, see :func:`cholesky_solve`), each with its step of the forward substitution
+    ``L y = b`` (``b`` flat, in place). Column ``j`` reads and updates rows ``j .. j + KD``
+    only. ``row`` is (KD + 1,) scratch. Returns 0, or the 1-based row where ``H`` is not
+    positive definite."""
     n = ab.shape[0]
-    row = np.empty(KD + 1)
-    for j in range(n):
+    for j in range(j0, j1):
         ajj = ab[j, 0]
         if not ajj > 0.0:
             return j + 1
@@ -386,7 +444,14 @@ def cholesky_solve(ab, b):  # pragma: no cover - compiled
                 lij = ab[j, i]
                 for k in range(i, kn + 1):
                     ab[j + i, k - i] -= ab[j, k] * lij
-    for j in range(n - 1, -1, -1):  # L^T x = y; the term of x[j + 1] last (shorter chain)
+    return 0
+
+
+@njit(**_JIT)
+def back_substitute(ab, b):  # pragma: no cover - compiled
+    """``L^T x = y`` in place (``b`` flat holds y, then x); ``ab`` holds the factor."""
+    n = ab.shape[0]
+    for j in range(n - 1, -1, -1):  # the term of x[j + 1] last (shorter chain)
         kn = min(KD, n - 1 - j)
         s = b[j]
         for d in range(2, kn + 1):
@@ -394,7 +459,18 @@ def cholesky_solve(ab, b):  # pragma: no cover - compiled
         if kn >= 1:
             s -= ab[j, 1] * b[j + 1]
         b[j] = s / ab[j, 0]
-    return 0
+
+
+@njit(**_JIT)
+def cholesky_solve(ab, b):  # pragma: no cover - compiled
+    """Solve ``H x = b`` in place (``b`` flat (n,)) by a lower banded Cholesky factorisation
+    of ``ab`` ((n, KD + 1), C order, ``ab[j, d] = H[j + d, j]``; overwritten by the factor),
+    the forward substitution fused into the factorisation (one pass over the band less).
+    Returns 0, or the 1-based row where ``H`` is not positive definite."""
+    info = _factor_columns(ab, b, 0, ab.shape[0], np.empty(KD + 1))
+    if info == 0:
+        back_substitute(ab, b)
+    return info
 
 
 def prior_terms(pb, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:

@@ -380,8 +380,10 @@ def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
         else np.zeros((3, 3))
     args = (pb.tau, pb.gyro, pb.acc, pb.w_motion, pb.w_vel, pb.w_vprior, pb.w_bg_walk,
             p.huber_k, 1.0 / p.gyro_bias_std**2)
-    jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band, g)
+    c_asm, info = jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band, g,
+                               np.empty(T * BLOCK), False)
     c = jit.cost(st.quat, st.velocity, st.gyro_bias, *args)
+    assert info == 0 and c_asm == c  # the assembly's cost is the cost pass's, to the bit
     if priors:
         idx, Hp, gp, cp = jit.prior_terms(pb, st.quat)
         jit.add_priors(band, g, idx, Hp, gp)
@@ -397,17 +399,31 @@ def test_compiled_assembly_matches_numpy_assembly(priors: bool) -> None:
     H, xs = ne.dense(), jit.to_state_order(x.reshape(T, BLOCK)).reshape(-1)
     resid = H @ xs + ne.grad.reshape(-1)
     assert np.abs(resid).max() < 1e-12 * np.abs(H).max() * np.abs(xs).max()
+    if not priors:  # the factorisation fused into the assembly: the same step to the bit
+        band2, y = np.empty_like(band), np.empty(T * BLOCK)
+        _, info = jit.assemble(st.quat, st.velocity, st.gyro_bias, *args, gauge, band2,
+                               np.empty((T, BLOCK)), y, True)
+        jit.back_substitute(band2, y)
+        assert info == 0
+        np.testing.assert_array_equal(y, x)
+        np.testing.assert_array_equal(band2, band)
 
 
-def test_numpy_fallback_gives_the_same_trajectory() -> None:
-    """The numba pass and the numpy path (the fallback without numba) agree."""
+@pytest.mark.parametrize("priors", [False, True])
+def test_numpy_fallback_gives_the_same_trajectory(priors: bool) -> None:
+    """The numba pass (with the factorisation fused into the assembly, or, with priors, the
+    separate solve) and the numpy path (the fallback without numba) agree."""
     m = make_motion(duration=5.0, rate_hz=100.0, seed=4, gyro_noise=0.01,
                     gyro_bias=(0.01, 0.0, 0.0))
     q0 = initial_orientation(m.samples)
-    fast = Smoother(m.samples, q0, use_jit=True)
+    pr = None
+    if priors:
+        index = np.array([50, 250, 450])
+        pr = OrientationPriors(index, m.truth[index], np.array([0.01, 0.02, 0.05]))
+    fast = Smoother(m.samples, q0, use_jit=True, priors=pr)
     if not fast.use_jit:
         pytest.skip("numba is not installed")
-    slow = Smoother(m.samples, q0, use_jit=False)
+    slow = Smoother(m.samples, q0, use_jit=False, priors=pr)
     a, b = fast.run(), slow.run()
     assert a.iterations == b.iterations >= 2
     assert np.max(quat.angle_between(a.quat, b.quat)) < 1e-6
