@@ -15,7 +15,6 @@ The app only calls core and keeps the results; all estimation is in core.
 
 from __future__ import annotations
 
-import importlib.util
 import threading
 import time
 from collections.abc import Callable
@@ -31,14 +30,6 @@ PGD = "PGD"
 SMOOTHER = "smoother"
 CAMERA = "smoother + camera"
 BACKGROUND = (SMOOTHER, CAMERA)
-
-
-def vision_available() -> bool:
-    """Whether ``core.vision`` (camera-aided orientation, issue 10) is in this build."""
-    try:
-        return importlib.util.find_spec("core.vision") is not None
-    except (ImportError, ValueError):
-        return False
 
 
 @dataclass(frozen=True)
@@ -116,9 +107,6 @@ class BackgroundEstimates:
         """Start the camera-aided estimate (after the smoother). DataError if impossible."""
         if camera is None or len(camera) == 0:
             raise DataError("Refine with camera", "this dataset has no camera")
-        if not vision_available():
-            raise DataError("Refine with camera", "camera-aided orientation (core.vision) is "
-                            "not part of this build yet")
         if self.get(CAMERA) is not None:
             return
         self._start(CAMERA, lambda: self._run_camera(camera))

@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 
 from app.dataset import DEFAULT_UPLOAD_LIMIT, Dataset, build_dataset, load_uploaded
-from app.estimates import BACKGROUND, CAMERA, PGD, BackgroundEstimates, vision_available
+from app.estimates import BACKGROUND, CAMERA, PGD, BackgroundEstimates
 from app.optimizer_worker import DEFAULT_PACE, OptimizerSnapshot, OptimizerWorker
 from app.stitch_worker import StitchProgress, StitchWorker
 from app.timeline import Player
@@ -395,11 +395,11 @@ class AppState:
 
     # ------------------------------------------------------------------ estimates
     def estimate_options(self) -> list[str]:
-        """Names for the "Estimate" dropdown: PGD, smoother and, where the set has a camera
-        and ``core.vision`` exists, the camera-aided one."""
+        """Names for the "Estimate" dropdown: PGD, smoother and, where the set has a camera,
+        the camera-aided one."""
         ds = self.dataset
         names = [PGD, BACKGROUND[0]]
-        if ds is not None and ds.camera is not None and len(ds.camera) > 0 and vision_available():
+        if ds is not None and ds.camera is not None and len(ds.camera) > 0:
             names.append(CAMERA)
         return names
 
@@ -449,7 +449,7 @@ class AppState:
     def refine_with_camera(self) -> None:
         """Start the camera-aided estimate (core.vision.refine_with_camera) in the background.
 
-        Raises DataError without a camera or without ``core.vision`` in the build."""
+        Raises DataError without a camera."""
         ds = self.dataset
         if ds is None or self.estimates is None:
             raise DataError("Refine with camera", "no dataset loaded")

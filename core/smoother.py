@@ -247,7 +247,7 @@ class Smoother:
     def _jit_step(self) -> float:
         """:meth:`step` through the compiled pass (same model and solver order). The first
         step reuses the assembly done for the initial cost in ``__init__``."""
-        p, st = self.params, self.state
+        st = self.state
         T = st.quat.shape[0]
         t0 = time.perf_counter()
         if not self._jassembled:
@@ -286,9 +286,14 @@ class Smoother:
         finally:
             self.timings["line_search"] += time.perf_counter() - t2
         self.state = SmootherState(quat=qn, velocity=vn, gyro_bias=bn)
+        return self._accept(c0, c)
+
+    def _accept(self, c0: float, c: float) -> float:
+        """Book an accepted step from cost ``c0`` to ``c``; converged once the relative
+        decrease is below ``params.tol``. Returns ``c``."""
         self.iterations += 1
         self.cost_history.append(c)
-        if (c0 - c) <= p.tol * max(c0, 1e-300):
+        if (c0 - c) <= self.params.tol * max(c0, 1e-300):
             self.converged = True
         return c
 
@@ -328,11 +333,7 @@ class Smoother:
             self.timings["line_search"] += time.perf_counter() - t2
         self.state = trial
         self._res = res
-        self.iterations += 1
-        self.cost_history.append(c)
-        if (c0 - c) <= p.tol * max(c0, 1e-300):
-            self.converged = True
-        return c
+        return self._accept(c0, c)
 
     def run(self, n: int | None = None) -> SmootherResult:
         """Run up to ``n`` (default ``params.max_iterations``) iterations or until converged."""

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.dataset import build_dataset
-from app.estimates import CAMERA, PGD, SMOOTHER, vision_available
+from app.estimates import CAMERA, PGD, SMOOTHER
 from app.state import AppState
 from core import quaternion as Q
 from core.errors import DataError
@@ -91,13 +91,7 @@ def test_unknown_estimate_is_refused(state):
     assert state.estimate_name == PGD
 
 
-def test_refine_with_camera_calls_core_vision_or_says_it_is_missing(state):
-    if not vision_available():
-        assert CAMERA not in state.estimate_options()
-        with pytest.raises(DataError, match="core.vision"):
-            state.refine_with_camera()
-        assert CAMERA not in state.all_estimates()
-        return
+def test_refine_with_camera_adds_the_camera_aided_estimate(state):
     assert CAMERA in state.estimate_options()
     state.select_estimate(CAMERA)
     wait_for(lambda: CAMERA in state.all_estimates(), 240, "the camera-aided estimate")

@@ -201,10 +201,8 @@ def test_estimate_selector_changes_the_rig_the_metrics_and_the_panorama(app, pag
 
 
 def test_refine_with_camera_adds_the_camera_aided_estimate(app, page):
-    from app.estimates import CAMERA, vision_available
+    from app.estimates import CAMERA
 
-    if not vision_available():
-        pytest.skip("core.vision is not in this build")
     st = app.state
     wait_for(lambda: SMOOTHER in st.all_estimates(), 60, "the background smoother")
     button(page, "Refine with camera").click()

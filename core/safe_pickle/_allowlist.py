@@ -18,12 +18,6 @@ from core.safe_pickle._builtins import (
 from core.safe_pickle._dtypes import _make_dtype
 from core.safe_pickle._refusal import _NDARRAY, _Guard
 
-try:  # numpy >= 2
-    from numpy._core import multiarray as _np_multiarray  # noqa: F401 (presence check)
-    _NP_CORE = "numpy._core"
-except ImportError:  # pragma: no cover - numpy 1.x
-    _NP_CORE = "numpy.core"
-
 
 def _allowlist() -> dict[tuple[str, str], _Guard]:
     table: dict[tuple[str, str], Callable[..., Any]] = {}

@@ -33,6 +33,7 @@ from core.data import Camera, ImuSamples
 from core.errors import DataError, EstimationError
 from core.panorama.camera import PinholeCamera
 from core.panorama.pipeline import FrameOrientations, frame_orientations
+from core.smoother import OrientationPriors, Smoother, SmootherParams
 
 from .calib import CalibParams, estimate_calibration
 from .features import FeatureParams, detect_features
@@ -437,8 +438,6 @@ class _Run:
             try:
                 q_ref = _smooth_with_priors(self.samples, self.q0, q_ref, self.node_ts,
                                             self.fr.R, self.p)
-            except ImportError:
-                self.notes.append("smoother priors unavailable; corrections interpolated")
             except (EstimationError, DataError) as err:
                 self.notes.append(f"smoother failed ({err}); corrections interpolated")
         self.q_ref = _keep_start_heading(self.samples, q_ref, self.q_imu,
@@ -501,15 +500,10 @@ def _keep_start_heading(samples: ImuSamples, q_ref: np.ndarray, q_imu: np.ndarra
 
 def _smooth_with_priors(samples: ImuSamples, q0: np.ndarray, q_init: np.ndarray,
                         node_ts: np.ndarray, R_nodes: np.ndarray, p: RefineParams) -> np.ndarray:
-    """The banded IMU smoother with the frame rotations as unary priors (raises ImportError
-    when this ``core.smoother`` has no ``OrientationPriors``)."""
-    from core.smoother import OrientationPriors, Smoother
-
+    """The banded IMU smoother with the frame rotations as unary priors."""
     idx, target = sample_priors(samples.ts, q_init, node_ts, R_nodes)
     priors = OrientationPriors(index=idx, quat=target,
                                sigma_rad=np.full(idx.shape[0], math.radians(p.prior_sigma_deg)))
-    from core.smoother import SmootherParams
-
     # the camera observes the gyro bias; let it wander (a constant bias fitted to the whole
     # recording would bend the heading of the static start, where there are no frames)
     sp = SmootherParams(gyro_bias_walk=p.smoother_bias_walk)
